@@ -95,6 +95,25 @@ def _json_default(o: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
+def source_code_inputs(source) -> dict[str, Path]:
+    """The project files that define a source's behaviour, as manifest inputs, so an edited
+    heuristic (or any in-project source) is re-evaluated. A degraded source (``.base``) counts
+    its base's files too; a class can name extra files in ``code_files``."""
+    import inspect  # noqa: PLC0415
+
+    files: list[Path] = []
+    seen = set()
+    while source is not None and id(source) not in seen:
+        seen.add(id(source))
+        try:
+            files.append(Path(inspect.getsourcefile(type(source))).resolve())
+        except (TypeError, OSError):
+            pass
+        files += [Path(f).resolve() for f in getattr(source, "code_files", ())]
+        source = getattr(source, "base", None)
+    return {f"source_code/{f.name}": f for f in dict.fromkeys(files) if f.is_file()}
+
+
 def make_manifest(stage: str, config: dict, inputs: dict[str, str | Path] | None = None,
                   figures: dict | None = None, wall_s: float | None = None) -> dict:
     return {

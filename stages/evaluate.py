@@ -37,7 +37,7 @@ from pipeline.data.normalize import MinMax, Normalizer
 from pipeline.envs.registry import TASKS, get_task
 from pipeline.rollout import (EpisodeResult, Window, episode_key, policy_chunk_fn, rollout, source_chunk_fn,
                               window_from_dict)
-from stages.common import (StageError, atomic_dir, datasets_dir, make_manifest, manifest_is_current, runs_dir,
+from stages.common import (StageError, source_code_inputs, atomic_dir, datasets_dir, make_manifest, manifest_is_current, runs_dir,
                            write_json)
 
 COLUMNS = ("task", "method", "source", "interpolant", "steps", "seed", "episode", "success", "subtasks",
@@ -240,6 +240,7 @@ def resolve(cfg: EvalConfig, device: torch.device) -> Target:
     path = Path(cfg.target.partition(":")[2].split("?")[0])
     if kind == "dapg" and path.is_file():
         inputs["policy"] = path
+    inputs.update(source_code_inputs(source))
     return Target("source", task, SOURCE_METHOD, cfg.target, "", window, normalizer, (0,), source=source,
                   inputs=inputs, data_kind=data_kind(meta), dataset=dataset)
 
@@ -287,6 +288,7 @@ def _resolve_run(cfg: EvalConfig, folder: Path, device: torch.device) -> Target:
                 meta = _read_meta(candidate)
                 break
     inputs = {name: folder / name for name in ("model.safetensors", "config.json", "normalizer.json")}
+    inputs.update(source_code_inputs(source))
     return Target("run", task, method, ref, _interpolant_label(policy.cfg), window, loaded.normalizer,
                   cfg.steps, run_dir=folder, policy=policy, source=source, inputs=inputs,
                   data_kind=conf.get("data_kind") or data_kind(meta), dataset=conf.get("dataset"))

@@ -55,7 +55,7 @@ from pipeline.sources.base import Source, SourceContext, make_source
 from pipeline.sources.cvae import WEIGHTS_FILE as CVAE_WEIGHTS
 from pipeline.sources.degrade import split_ref
 from pipeline.training import BatchOrder, TrainConfig, Trainer, seed_for
-from stages.common import (StageError, atomic_dir, make_manifest, manifest_is_current, runs_dir,
+from stages.common import (StageError, source_code_inputs, atomic_dir, make_manifest, manifest_is_current, runs_dir,
                            sha256_file, write_json)
 from stages.datasets import dataset_folder
 
@@ -298,9 +298,10 @@ def source_inputs(ref: str, source: Source | None) -> dict[str, Path]:
     `inputs` attribute ({name: path}), else the weights a cvae:RUN or dapg:PATH ref points at."""
     if source is None:
         return {}
+    code = source_code_inputs(source)
     named = getattr(source, "inputs", None)
     if isinstance(named, dict):
-        return {f"source.{k}": Path(v) for k, v in named.items()}
+        return {**code, **{f"source.{k}": Path(v) for k, v in named.items()}}
     base, _ = split_ref(ref)                     # drop "+noise=..." / "+blend=..." suffixes
     kind, _, arg = base.partition(":")
     path = None
@@ -311,7 +312,7 @@ def source_inputs(ref: str, source: Source | None) -> dict[str, Path]:
                 break
     elif kind == "dapg" and arg:
         path = Path(arg.partition("?")[0])
-    return {"source": path} if path is not None and path.is_file() else {}
+    return {**code, **({"source": path} if path is not None and path.is_file() else {})}
 
 
 def default_name(cfg: TrainRunConfig, dataset_name: str) -> str:

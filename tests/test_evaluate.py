@@ -294,3 +294,21 @@ def test_bad_input_exits_2_and_writes_nothing(workdirs, case):
 def test_report_of_nothing_exits_2(workdirs):
     result = invoke("report", workdirs[1] / "missing")
     assert result.exit_code == 2 and said(result, "no episodes.parquet")
+
+
+def test_source_code_is_a_manifest_input(workdirs):
+    """An edited heuristic must invalidate evaluations and training runs built on it."""
+    from pipeline.sources.base import SourceContext, make_source
+    from stages.common import source_code_inputs
+
+    task = get_task("adroit-door")
+    norm = Normalizer(MinMax(-np.ones(task.obs_dim), np.ones(task.obs_dim)),
+                      MinMax(-np.ones(task.action_dim), np.ones(task.action_dim)))
+    ctx = SourceContext(task.name, task.obs_dim, task.action_dim, 2, 16, norm)
+    names = set(source_code_inputs(make_source("heuristic+noise=0.1", ctx)))
+    assert {"source_code/heuristic.py", "source_code/_adroit.py", "source_code/degrade.py"} <= names
+    result = invoke("evaluate", "heuristic", "--task", "adroit-door", "--episodes", 1, "--seeds", "0",
+                    "--envs", 1, "--out", str(workdirs[1] / "heur"))
+    assert result.exit_code == 0, result.output
+    manifest = json.loads((workdirs[1] / "heur" / "manifest.json").read_text())
+    assert {"source_code/heuristic.py", "source_code/_adroit.py"} <= set(manifest["inputs"])

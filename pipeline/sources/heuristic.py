@@ -90,6 +90,7 @@ class HeuristicSource:
         if ctx.task not in TASKS:
             raise ValueError(f"heuristic source: no heuristic for task {ctx.task!r}; known: {', '.join(TASKS)}")
         self.task, self.ctx, self.noise = ctx.task, ctx, float(noise)
+        self.code_files = (A.__file__,)  # the shared Adroit helpers shape its actions too
         self.ref = "heuristic" if noise == DEFAULT_NOISE else f"heuristic:{noise:g}"
         self.H = ctx.pred_horizon
         self.reach = _reach_map(ctx.task)
