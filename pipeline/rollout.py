@@ -323,21 +323,20 @@ def source_chunk_fn(source, device="cpu") -> ChunkFn:
     return chunk
 
 
-def policy_chunk_fn(policy, source, steps: int, device="cpu", seed: int = 0) -> ChunkFn:
+def policy_chunk_fn(policy, source, steps: int, device="cpu") -> ChunkFn:
     """A trained Policy refining `source` samples in `steps` steps.
 
     cond = the flattened normalised obs window (N, To * O). a0 comes from `source` per row
-    with its episode's generator (for DDIM `source` is the N(0, I) GaussianSource); the
-    SDE's noise is drawn from one generator for the batch, seeded with `seed`.
+    with its episode's generator (for DDIM `source` is the N(0, I) GaussianSource), and so
+    does each row's SDE noise: an episode's actions do not depend on the batch it ran in.
     """
     gens = _KeyGenerators(device)
-    batch_gen = torch.Generator(torch.device(device)).manual_seed(int(seed))
 
     @torch.inference_mode()
     def chunk(obs: np.ndarray, keys: np.ndarray, callback=None) -> np.ndarray:
         o = torch.as_tensor(obs, device=device)                       # (N, To, O)
         a0 = _source_sample(source, o, keys, gens)                    # (N, H, A)
         cond = o.reshape(o.shape[0], -1)                              # (N, To * O)
-        a1 = policy.sample(cond, a0, steps, generator=batch_gen, callback=callback)
+        a1 = policy.sample(cond, a0, steps, generator=[gens(int(k)) for k in keys], callback=callback)
         return a1.cpu().numpy()
     return chunk

@@ -398,7 +398,7 @@ def _run(cfg: EvalConfig, device: torch.device, progress, t_start: float) -> Pat
                 for seed in cfg.seeds:
                     keys = [episode_key(seed, e) for e in range(cfg.episodes)]
                     if target.kind == "run":
-                        chunk_fn = policy_chunk_fn(target.policy, target.source, k, device, seed=episode_key(seed, k))
+                        chunk_fn = policy_chunk_fn(target.policy, target.source, k, device)
                     else:
                         chunk_fn = source_chunk_fn(target.source, device)
                     hook = None

@@ -190,7 +190,8 @@ def test_cli_evaluates_a_tiny_run_end_to_end(workdirs):
 
 @pytest.mark.slow
 def test_batched_evaluation_equals_unbatched(workdirs):
-    tiny_run(workdirs[1] / "tiny", sampler="ode")
+    # the SDE: each episode's noise comes from its own generator, as its source sample does
+    tiny_run(workdirs[1] / "tiny", sampler="sde")
     frames = []
     for envs in (3, 1):
         out = evaluate_stage.run(EvalConfig(target="tiny", steps=(2,), episodes=3, seeds=(4,), envs=envs,
@@ -312,3 +313,17 @@ def test_source_code_is_a_manifest_input(workdirs):
     assert result.exit_code == 0, result.output
     manifest = json.loads((workdirs[1] / "heur" / "manifest.json").read_text())
     assert {"source_code/heuristic.py", "source_code/_adroit.py"} <= set(manifest["inputs"])
+
+
+def test_sde_noise_per_row_does_not_depend_on_the_batch():
+    from pipeline.bridge.samplers import randn_like_rows
+
+    a = torch.zeros(3, 4, 2)
+    gens = [torch.Generator().manual_seed(k) for k in (7, 8, 9)]
+    batch = randn_like_rows(a, gens)
+    for i, k in enumerate((7, 8, 9)):
+        alone = randn_like_rows(a[:1], [torch.Generator().manual_seed(k)])
+        assert torch.equal(batch[i:i + 1], alone)
+    assert not torch.equal(batch[0], batch[1])
+    with pytest.raises(ValueError, match="2 per-row generators for a batch of 3"):
+        randn_like_rows(a, gens[:2])

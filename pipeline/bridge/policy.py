@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
 
+from typing import Sequence
+
 import torch
 from torch import Tensor
 
@@ -74,10 +76,12 @@ class Policy:
         return bridger_loss(self.net, c.interpolant, a0, a1, cond, c.velocity, generator)
 
     @torch.no_grad()
-    def sample(self, cond: Tensor | None, a0: Tensor, steps: int, generator: torch.Generator | None = None,
+    def sample(self, cond: Tensor | None, a0: Tensor, steps: int,
+               generator: torch.Generator | Sequence[torch.Generator] | None = None,
                callback: StepCallback | None = None, net: torch.nn.Module | None = None) -> Tensor:
         """a0: source actions (bridger, residual) or Gaussian noise (ddim), (B, H, A).
-        `net` overrides the trained network (pass the EMA copy)."""
+        `net` overrides the trained network (pass the EMA copy). `generator` draws the SDE's
+        noise: one for the batch, or one per row (see samplers.randn_like_rows)."""
         c, net = self.cfg, net or self.net
         if c.method == "ddim":
             return ddim.ddim_sample(ddim.net_eps(net, cond), a0, c.ddim, steps, callback)

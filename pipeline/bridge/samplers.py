@@ -21,7 +21,7 @@ velocity (decomposed v or full b) and the score s at scalar time t. Every sample
 from __future__ import annotations
 
 import math
-from typing import Callable
+from typing import Callable, Sequence
 
 import torch
 from torch import Tensor
@@ -49,8 +49,21 @@ def time_grid(steps: int, device=None) -> Tensor:
     return torch.linspace(0.0, 1.0, steps + 1, device=device, dtype=torch.float64)
 
 
+def randn_like_rows(a: Tensor, generator) -> Tensor:
+    """Standard normal noise shaped like `a`. `generator` is None, one torch.Generator for the
+    whole batch, or a sequence of generators, one per row: then row i's noise comes from
+    generator i alone, so a row's sample does not depend on which other rows share the batch."""
+    if generator is None or isinstance(generator, torch.Generator):
+        return torch.randn(a.shape, device=a.device, dtype=a.dtype, generator=generator)
+    gens = list(generator)
+    if len(gens) != a.shape[0]:
+        raise ValueError(f"generator: {len(gens)} per-row generators for a batch of {a.shape[0]}")
+    return torch.cat([torch.randn((1, *a.shape[1:]), device=a.device, dtype=a.dtype, generator=g)
+                      for g in gens])
+
+
 def sample(fields: FieldFn, a0: Tensor, interp: Interpolant, steps: int, method: str = "sde",
-           generator: torch.Generator | None = None, callback: StepCallback | None = None,
+           generator: torch.Generator | Sequence[torch.Generator] | None = None, callback: StepCallback | None = None,
            published: bool = False) -> Tensor:
     """Transport source samples a0 (B, ...) at t = 0 to t = 1 in `steps` steps."""
     if method not in METHODS:
@@ -69,7 +82,7 @@ def sample(fields: FieldFn, a0: Tensor, interp: Interpolant, steps: int, method:
             eps = interp.eps_scale * (1 - t0)
             a = a + (b + eps * out["s"]) * dt
             if k < steps - 1 or published:
-                xi = torch.randn(a.shape, device=a.device, dtype=a.dtype, generator=generator)
+                xi = randn_like_rows(a, generator)
                 a = a + (math.sqrt(2 * eps) * dt if published else math.sqrt(2 * eps * dt)) * xi
         elif method == "ode":
             a = a + b * dt
