@@ -4,12 +4,12 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 BRIDGER := $(VENV)/bin/bridger
 STAMP  := $(VENV)/.installed
-OUT    ?= runs/toy
+OUT    ?= runs/demo
 
 export MUJOCO_GL ?= egl
 export RERUN_ANALYTICS ?= false
 
-.PHONY: install demo test test-fast bench paper-toy clean
+.PHONY: install demo demo-toy test test-fast bench paper-toy clean
 
 install: $(STAMP)
 
@@ -21,8 +21,16 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
+# The main job on its embedded default (stages/demo.py), nothing downloaded: scripted-expert
+# demos on AdroitHandDoor-v1 -> CVAE -> BRIDGeR (CVAE, heuristic, Gaussian; ODE sampler) and
+# DDIM at equal size -> evaluate K = 1, 2, 5, 10 -> report. About 13 minutes on 2 CPU cores;
+# each stage is skipped when its manifest is current.
 demo: $(STAMP)
-	$(BRIDGER) toy --out $(OUT)
+	$(BRIDGER) demo --out $(OUT)
+
+# The 2D synthetic study's quick preset (~3 minutes).
+demo-toy: $(STAMP)
+	$(BRIDGER) toy --out runs/toy
 
 paper-toy: $(STAMP)
 	$(BRIDGER) toy --out runs/paper-toy --preset paper
@@ -39,17 +47,21 @@ bench: $(STAMP)
 clean:
 	rm -rf $(VENV) *.egg-info
 
-# The main job on Adroit Door (stages/demo.py): scripted-expert demos -> CVAE -> BRIDGeR
-# (CVAE, heuristic, Gaussian; ODE sampler) and DDIM -> evaluate K = 1, 2, 5, 10 -> report.
-# About 15 minutes on 2 CPU cores; each stage is skipped when its manifest is current.
-.PHONY: demo-door paper-door-human
-demo-door: $(STAMP)
-	$(BRIDGER) demo --out runs/demo
+.PHONY: demo-door paper-door-human paper-adroit-expert
+demo-door: demo
 
 # The paper's Table I setting: the 25 DAPG human door demos; BRIDGeR (CVAE, heuristic,
 # Gaussian; power and linear), residual and DDIM at K = 5, 20, 80, the paper's numbers beside
-# ours. BUDGET=paper is the paper's scale (hours); BUDGET=default or tiny are smaller.
+# ours. BUDGET=default (the default: sized to finish overnight on 2 CPU cores) | paper (the
+# paper's network widths and steps: days on a CPU, hours on a GPU) | tiny (a minute).
 DEMOS  ?= ../shared/data/adroit/door-v0_demos.pickle
-BUDGET ?= paper
+BUDGET ?= default
 paper-door-human: $(STAMP)
 	$(BRIDGER) demo --setting door-human --demos $(DEMOS) --budget $(BUDGET) --out runs/paper-door-human-$(BUDGET)
+
+# Door, hammer, pen and relocate from DAPG expert rollouts (25 per task, the policy's own
+# action noise): BRIDGeR (CVAE power and linear, heuristic on door/hammer, Gaussian),
+# residual and DDIM at K = 5, 20, 80. BUDGET as above.
+POLICIES ?= ../shared/data/adroit/dapg_policies
+paper-adroit-expert: $(STAMP)
+	$(BRIDGER) demo --setting adroit-expert --policies $(POLICIES) --budget $(BUDGET) --out runs/paper-adroit-expert-$(BUDGET)

@@ -31,11 +31,16 @@ def _progress():
 @app.command("demo")
 def demo(
     out: Optional[str] = typer.Option(None, "--out", help="output folder [default: $BRIDGER_RUNS/demo-door[-BUDGET]]"),
-    budget: str = typer.Option("default", help="tiny (under a minute) | default (<= 15 min on 2 cores) "
-                                                "| paper (door-human only; hours)"),
+    budget: str = typer.Option("default", help="tiny (under a minute) | default (door-scripted: <= 15 min on "
+                                                "2 cores) | paper (door-human, adroit-expert; hours)"),
     setting: str = typer.Option("door-scripted", help="door-scripted (the embedded scripted expert, nothing "
-                                                       "downloaded) | door-human (the DAPG human demos, --demos)"),
+                                                       "downloaded) | door-human (the DAPG human demos, --demos) "
+                                                       "| adroit-expert (DAPG expert rollouts, --policies)"),
     demos: Optional[str] = typer.Option(None, help="door-human: the DAPG demonstrations pickle"),
+    policies: Optional[str] = typer.Option(None, help="adroit-expert: folder of the DAPG expert policies "
+                                                      "(door-v0.pickle, hammer-v0.pickle, ...)"),
+    tasks: str = typer.Option("adroit-door,adroit-hammer,adroit-pen,adroit-relocate",
+                              help="adroit-expert: comma-separated tasks"),
     sampler: str = typer.Option("ode", help="BRIDGeR's sampler: ode (default) | sde | heun"),
     gamma_scale: float = typer.Option(0.03, help="d in γ(t) = d·sqrt(2t(1−t))"),
     eps_scale: float = typer.Option(1.0, help="c in ε(t) = c·(1−t) (the SDE's diffusion; unused by the ODE)"),
@@ -49,7 +54,8 @@ def demo(
     manifest is current."""
     from stages import demo as stage  # noqa: PLC0415
 
-    cfg = stage.DemoConfig(out=out, budget=budget, setting=setting, demos=demos, sampler=sampler,
+    cfg = stage.DemoConfig(out=out, budget=budget, setting=setting, demos=demos, policies=policies,
+                           tasks=tuple(t.strip() for t in tasks.split(",") if t.strip()), sampler=sampler,
                            gamma_scale=gamma_scale, eps_scale=eps_scale, device=device, threads=threads,
                            overwrite=overwrite)
     with _progress() as (start, bar_console):

@@ -58,7 +58,9 @@ from stages.common import (StageError, atomic_dir, datasets_dir, make_manifest, 
                            write_json)
 
 TASK = "adroit-door"
-SETTINGS = ("door-scripted", "door-human")
+SETTINGS = ("door-scripted", "door-human", "adroit-expert")
+EXPERT_TASKS = ("adroit-door", "adroit-hammer", "adroit-pen", "adroit-relocate")
+HEURISTIC_TASKS = ("adroit-door", "adroit-hammer")   # pipeline/sources/heuristic.py
 COLLECT_SEED = 1_000_000           # reset seed of the first demonstration episode
 EXPERT_FILES = ("pipeline/sources/scripted.py", "pipeline/sources/_adroit.py")
 REPO = Path(__file__).resolve().parent.parent
@@ -110,6 +112,16 @@ BUDGETS: dict[str, dict[str, Budget]] = {
                        episodes=2, seeds=(0,), envs=2, rerun_episodes=1, net="mlp", hidden=64),
         "default": DEFAULT_SCRIPTED,
     },
+    # adroit-expert: `demos` DAPG expert rollouts per task (the policy's own action noise)
+    "adroit-expert": {
+        "tiny": Budget(demos=2, cvae_steps=20, train_steps=20, batch_size=32, warmup_steps=5, steps=(5, 20),
+                       episodes=2, seeds=(0,), envs=2, rerun_episodes=1, net="mlp", hidden=64),
+        "default": Budget(demos=25, cvae_steps=2000, train_steps=3000, batch_size=128, warmup_steps=200,
+                          steps=(5, 20, 80), episodes=20, seeds=(0, 1, 2), envs=10, net="mlp", hidden=512),
+        "paper": Budget(demos=25, cvae_steps=10000, train_steps=50000, batch_size=256, warmup_steps=500,
+                        steps=(5, 20, 80), episodes=100, seeds=(0, 1, 2), envs=25, down_dims=(256, 512, 1024),
+                        cvae_hidden=1024, lr=1e-4),
+    },
     "door-human": {
         "tiny": Budget(demos=0, cvae_steps=20, train_steps=20, batch_size=32, warmup_steps=5, steps=(5, 20),
                        episodes=2, seeds=(0,), envs=2, rerun_episodes=1),
@@ -145,6 +157,8 @@ MODELS = {
                    Model("bridger", "cvae", "linear"), Model("bridger", "heuristic", "linear"),
                    Model("bridger", "gaussian", "linear"), Model("residual", "cvae"),
                    Model("residual", "heuristic"), Model("ddim", None)),
+    "adroit-expert": (Model("bridger", "cvae"), Model("bridger", "heuristic"), Model("bridger", "gaussian"),
+                      Model("bridger", "cvae", "linear"), Model("residual", "cvae"), Model("ddim", None)),
 }
 BARE_SOURCES = ("cvae", "heuristic", "gaussian")
 
@@ -155,6 +169,8 @@ class DemoConfig:
     budget: str = "default"
     setting: str = "door-scripted"
     demos: str | None = None                # door-human: the DAPG demonstrations pickle
+    policies: str | None = None             # adroit-expert: folder of the DAPG policies (door-v0.pickle, ...)
+    tasks: tuple[str, ...] = EXPERT_TASKS   # adroit-expert: which of them
     sampler: str = "ode"                    # BRIDGeR's sampler (sde | ode | heun)
     gamma_scale: float = 0.03
     eps_scale: float = 1.0
@@ -180,6 +196,20 @@ def _quiet_start(_desc, _total):
     return lambda _n: None
 
 
+def tasks_of(cfg: DemoConfig) -> tuple[str, ...]:
+    if cfg.setting != "adroit-expert":
+        return (TASK,)
+    bad = [t for t in cfg.tasks if t not in EXPERT_TASKS]
+    if bad or not cfg.tasks:
+        raise StageError(f"--tasks: {bad[0] if bad else 'none given'}; expected some of {', '.join(EXPERT_TASKS)}")
+    return tuple(cfg.tasks)
+
+
+def models_for(setting: str, task: str) -> tuple["Model", ...]:
+    """The setting's columns, less the heuristic where the task has none."""
+    return tuple(m for m in MODELS[setting] if m.source != "heuristic" or task in HEURISTIC_TASKS)
+
+
 def budget_of(cfg: DemoConfig) -> Budget:
     if cfg.setting not in SETTINGS:
         raise StageError(f"--setting {cfg.setting!r}: expected one of {', '.join(SETTINGS)}")
@@ -196,7 +226,7 @@ def prefix_of(cfg: DemoConfig) -> str:
 def out_folder(cfg: DemoConfig) -> Path:
     if cfg.out:
         return Path(cfg.out)
-    base = "demo-door" if cfg.setting == "door-scripted" else "demo-door-human"
+    base = {"door-scripted": "demo-door", "door-human": "demo-door-human"}.get(cfg.setting, f"demo-{cfg.setting}")
     return runs_dir() / (base + ("" if cfg.budget == "default" else f"-{cfg.budget}"))
 
 
@@ -285,6 +315,37 @@ def ingest_human(name: str, demos: str | None, overwrite: bool, log: Log, start:
     t0 = time.perf_counter()
     folder = ingest_stage.run(replace(cfg, overwrite=True), progress=lambda d, t: _counter(start(d, t)))
     log(f"ingest: {path} -> {folder} ({time.perf_counter() - t0:.0f} s)")
+    return folder, False
+
+
+def expert_policy(policies: str | None, task: str) -> Path:
+    """The DAPG expert pickle of `task` in folder `policies` (door-v0.pickle for adroit-door)."""
+    if not policies:
+        raise StageError("--policies: the adroit-expert setting needs the folder of the DAPG expert policies "
+                         "(e.g. ../shared/data/adroit/dapg_policies)")
+    folder = Path(policies)
+    if not folder.is_dir():
+        raise StageError(f"--policies {policies}: no such folder")
+    path = folder / f"{task.removeprefix('adroit-')}-v0.pickle"
+    if not path.is_file():
+        raise StageError(f"--policies {policies}: {path.name} (the {task} expert) is missing")
+    return path
+
+
+def ingest_expert(name: str, task: str, policy: Path, b: Budget, overwrite: bool, log: Log,
+                  start: Start) -> tuple[Path, bool]:
+    """`demos` rollouts of the DAPG expert (with its own exp(log_std) action noise) as dataset `name`."""
+    final = datasets_dir() / name
+    cfg = ingest_stage.IngestConfig(source=f"rollout:{task}", name=name, task=task, policy=f"dapg:{policy}",
+                                    episodes=b.demos, seed=COLLECT_SEED)
+    inputs = {"policy": policy.resolve()}
+    for variant in (cfg, replace(cfg, overwrite=True)):
+        if not overwrite and manifest_is_current(final, "ingest", asdict(variant), inputs):
+            log(f"ingest: {final} is current, skipped")
+            return final, True
+    t0 = time.perf_counter()
+    folder = ingest_stage.run(replace(cfg, overwrite=True), progress=lambda d, t: _counter(start(d, t)))
+    log(f"ingest: {b.demos} rollouts of {policy.name} -> {folder} ({time.perf_counter() - t0:.0f} s)")
     return folder, False
 
 
@@ -406,13 +467,13 @@ def cell_stats(df: pl.DataFrame) -> list[dict]:
     ddof 1, / sqrt(n_seeds); None with one seed) and the binomial standard error over all
     episodes sqrt(p(1 − p) / n)."""
     out = []
-    keys = ["method", "source_kind", "interpolant", "steps"]
-    for key, g in sorted(df.group_by(keys), key=lambda x: (str(x[0][0]), str(x[0][1]), str(x[0][2]), x[0][3])):
+    keys = ["task", "method", "source_kind", "interpolant", "steps"]
+    for key, g in sorted(df.group_by(keys), key=lambda x: (*map(str, x[0][:4]), x[0][4])):
         per_seed = g.group_by("seed").agg(pl.col("success").cast(pl.Float64).mean().alias("s"))["s"].to_numpy()
         n, succ = g.height, int(g["success"].sum())
         p = succ / n
         out.append({
-            "method": key[0], "source": key[1], "interpolant": key[2], "K": int(key[3]),
+            "task": key[0], "method": key[1], "source": key[2], "interpolant": key[3], "K": int(key[4]),
             "episodes": n, "successes": succ, "rate": p, "seeds": len(per_seed),
             "seed_mean": float(per_seed.mean()), "seed_std": float(per_seed.std()),
             "se_seeds": float(per_seed.std(ddof=1) / math.sqrt(len(per_seed))) if len(per_seed) > 1 else None,
@@ -434,25 +495,29 @@ def headline(stats: list[dict], ks: tuple[int, ...]) -> tuple[str, list[dict]]:
 
     "Beat" = a higher success rate by more than two binomial standard errors of the difference,
     sqrt(se_b² + se_d²)."""
-    by = {(s["method"], s["source"], s["interpolant"], s["K"]): s for s in stats}
+    by = {(s["task"], s["method"], s["source"], s["interpolant"], s["K"]): s for s in stats}
+    tasks = sorted({s["task"] for s in stats})
     rows = []
-    for k in (k for k in ks if k <= 5):
-        ddim = by.get(("ddim", "gaussian", "", k))
-        for src in ("cvae", "heuristic"):
-            br = by.get(("bridger", src, "power3", k))
-            if ddim is None or br is None:
-                continue
-            diff = br["rate"] - ddim["rate"]
-            se = math.sqrt(br["se_binomial"] ** 2 + ddim["se_binomial"] ** 2)
-            rows.append({"source": src, "K": k, "bridger": br["rate"], "ddim": ddim["rate"], "diff": diff,
-                         "counts": f"{br['successes']}/{br['episodes']} vs {ddim['successes']}/{ddim['episodes']}",
-                         "se_diff": se, "beat": diff > 2 * se, "lost": diff < -2 * se,
-                         "episodes": br["episodes"]})
+    for task in tasks:
+        for k in (k for k in ks if k <= 5):
+            ddim = by.get((task, "ddim", "gaussian", "", k))
+            for src in ("cvae", "heuristic"):
+                br = by.get((task, "bridger", src, "power3", k))
+                if ddim is None or br is None:
+                    continue
+                diff = br["rate"] - ddim["rate"]
+                se = math.sqrt(br["se_binomial"] ** 2 + ddim["se_binomial"] ** 2)
+                rows.append({"task": task, "source": src, "K": k, "bridger": br["rate"], "ddim": ddim["rate"],
+                             "diff": diff,
+                             "counts": f"{br['successes']}/{br['episodes']} vs {ddim['successes']}/{ddim['episodes']}",
+                             "se_diff": se, "beat": diff > 2 * se, "lost": diff < -2 * se,
+                             "episodes": br["episodes"]})
     if not rows:
         return "No K <= 5 was evaluated, so BRIDGeR and DDIM are not compared at K <= 5 here.", rows
     beat = [r for r in rows if r["beat"]]
     lost = [r for r in rows if r["lost"]]
-    detail = "; ".join(f"{'CVAE' if r['source'] == 'cvae' else 'heuristic'} K={r['K']} {_outcome(r)}: "
+    where = (lambda r: f"{r['task'].removeprefix('adroit-')} ") if len(tasks) > 1 else (lambda r: "")
+    detail = "; ".join(f"{where(r)}{'CVAE' if r['source'] == 'cvae' else 'heuristic'} K={r['K']} {_outcome(r)}: "
                        f"{r['bridger']:.2f} vs DDIM {r['ddim']:.2f} ({r['counts']}; difference {r['diff']:+.2f} ± {r['se_diff']:.2f})"
                        for r in rows)
     n = rows[0]["episodes"]
@@ -490,13 +555,13 @@ def write_report(folder: Path, cfg: DemoConfig, b: Budget, df: pl.DataFrame, sta
               "Success rate over all episodes of the cell; SE(seeds) = sample std of the per-seed rates "
               "(ddof 1) / sqrt(seeds); SE(binomial) = sqrt(p(1 − p) / episodes). The table's ± is the "
               "std over seeds (ddof 0), as in the paper.", "",
-              "| column | K | episodes | successes | rate | mean ± std (seeds) | SE(seeds) | SE(binomial) |",
-              "|---|---|---|---|---|---|---|---|"]
+              "| task | column | K | episodes | successes | rate | mean ± std (seeds) | SE(seeds) | SE(binomial) |",
+              "|---|---|---|---|---|---|---|---|---|"]
     for s in stats:
         label = "Source / " + report_stage._SOURCE_LABEL.get(s["source"], s["source"]) if s["method"] == "source" \
             else _label(s["method"], s["source"], s["interpolant"])
         se_seeds = "n/a (1 seed)" if s["se_seeds"] is None else f"{s['se_seeds']:.3f}"
-        lines.append(f"| {label} | {s['K']} | {s['episodes']} | {s['successes']} | {s['rate']:.3f} | "
+        lines.append(f"| {s['task']} | {label} | {s['K']} | {s['episodes']} | {s['successes']} | {s['rate']:.3f} | "
                      f"{s['seed_mean']:.2f} ± {s['seed_std']:.2f} | {se_seeds} | {s['se_binomial']:.3f} |")
     lines += ["", "## How these numbers were made", ""]
     lines += [f"- {line}" for line in facts["lines"]]
@@ -526,43 +591,60 @@ def run(cfg: DemoConfig, log: Log | None = None, start: Start | None = None) -> 
         walls[label] = time.perf_counter() - t
         return res
 
-    # 1. data
-    if cfg.setting == "door-scripted":
-        dataset, skipped["collect"] = timed("collect", collect_scripted, prefix, b, cfg.overwrite, log, start)
-    else:
-        dataset, skipped["ingest"] = timed("ingest", ingest_human, prefix, cfg.demos, cfg.overwrite, log, start)
-    data_meta = json.loads((dataset / "meta.json").read_text())
-    # 2. the CVAE
-    cvae_name = f"{prefix}-cvae"
-    _, skipped["fit-source"], cvae_figs = timed("fit-source", fit_cvae, dataset.name, cvae_name, b, cfg.device,
-                                                cfg.threads, cfg.overwrite, log, start)
-    # 3. training
-    runs, params = {}, {}
-    for m in MODELS[cfg.setting]:
-        tcfg = train_config(m, dataset.name, cvae_name, m.name(prefix), b, cfg)
-        folder, skipped[f"train {m.name(prefix)}"] = timed(f"train {m.name(prefix)}", train_model, tcfg,
-                                                           cfg.overwrite, log, start)
-        runs[m] = folder
-        params[m.name(prefix)] = json.loads((folder / "manifest.json").read_text())["figures"]["params"]
-    # 4. evaluation
-    evals = []
+    evals, params, runs_all = [], {}, {}
+    metas: dict[str, tuple[dict, Path, dict]] = {}
     common = dict(episodes=b.episodes, seeds=b.seeds, envs=min(b.envs, b.episodes), device=cfg.device,
                   overwrite=cfg.overwrite)
-    for m, folder in runs.items():
-        ecfg = evaluate_stage.EvalConfig(target=str(folder), steps=b.steps, **common)
-        f, skipped[f"evaluate {folder.name}"] = timed(f"evaluate {folder.name}", evaluate, ecfg, folder.name,
-                                                      log, start)
-        evals.append(f)
-    for src in BARE_SOURCES:
-        ref = f"cvae:{cvae_name}" if src == "cvae" else src
-        name = f"{prefix}-eval-{src}"
-        ecfg = evaluate_stage.EvalConfig(target=ref, task=TASK, dataset=dataset.name, out=name,
-                                         obs_horizon=b.obs_horizon, pred_horizon=b.pred_horizon,
-                                         action_horizon=b.action_horizon, **common)
-        f, skipped[f"evaluate {name}"] = timed(f"evaluate {name}", evaluate, ecfg, name, log, start)
-        evals.append(f)
+    tasks = tasks_of(cfg)
+    if cfg.setting == "adroit-expert":
+        for task in tasks:               # every policy present before any work starts
+            expert_policy(cfg.policies, task)
+    for task in tasks:
+        tprefix = prefix if cfg.setting != "adroit-expert" else f"{prefix}-{task.removeprefix('adroit-')}"
+        # 1. data
+        if cfg.setting == "door-scripted":
+            dataset, skipped["collect"] = timed("collect", collect_scripted, tprefix, b, cfg.overwrite, log, start)
+        elif cfg.setting == "door-human":
+            dataset, skipped["ingest"] = timed("ingest", ingest_human, tprefix, cfg.demos, cfg.overwrite, log,
+                                               start)
+        else:
+            label = f"ingest {task}"
+            dataset, skipped[label] = timed(label, ingest_expert, tprefix, task, expert_policy(cfg.policies, task),
+                                            b, cfg.overwrite, log, start)
+        data_meta = json.loads((dataset / "meta.json").read_text())
+        # 2. the CVAE
+        cvae_name = f"{tprefix}-cvae"
+        label = "fit-source" if len(tasks) == 1 else f"fit-source {task}"
+        _, skipped[label], cvae_figs = timed(label, fit_cvae, dataset.name, cvae_name, b, cfg.device,
+                                             cfg.threads, cfg.overwrite, log, start)
+        metas[task] = (data_meta, dataset, cvae_figs)
+        # 3. training
+        runs = {}
+        for m in models_for(cfg.setting, task):
+            tcfg = train_config(m, dataset.name, cvae_name, m.name(tprefix), b, cfg)
+            folder, skipped[f"train {m.name(tprefix)}"] = timed(f"train {m.name(tprefix)}", train_model, tcfg,
+                                                                cfg.overwrite, log, start)
+            runs[m] = folder
+            params[m.name(tprefix)] = json.loads((folder / "manifest.json").read_text())["figures"]["params"]
+        runs_all[task] = runs
+        # 4. evaluation
+        for m, folder in runs.items():
+            ecfg = evaluate_stage.EvalConfig(target=str(folder), steps=b.steps, **common)
+            f, skipped[f"evaluate {folder.name}"] = timed(f"evaluate {folder.name}", evaluate, ecfg, folder.name,
+                                                          log, start)
+            evals.append(f)
+        for src in BARE_SOURCES:
+            if src == "heuristic" and task not in HEURISTIC_TASKS:
+                continue
+            ref = f"cvae:{cvae_name}" if src == "cvae" else src
+            name = f"{tprefix}-eval-{src}"
+            ecfg = evaluate_stage.EvalConfig(target=ref, task=task, dataset=dataset.name, out=name,
+                                             obs_horizon=b.obs_horizon, pred_horizon=b.pred_horizon,
+                                             action_horizon=b.action_horizon, **common)
+            f, skipped[f"evaluate {name}"] = timed(f"evaluate {name}", evaluate, ecfg, name, log, start)
+            evals.append(f)
     rerun_k = max([k for k in b.steps if k <= 5] or [min(b.steps)])
-    rerun_run = runs[Model("bridger", "cvae")]
+    rerun_run = runs_all[tasks[0]][Model("bridger", "cvae")]
     rcfg = evaluate_stage.EvalConfig(target=str(rerun_run), steps=(rerun_k,), episodes=b.rerun_episodes,
                                      seeds=(b.seeds[0],), envs=b.rerun_episodes, rerun=True,
                                      rerun_episodes=b.rerun_episodes, out=f"{prefix}-rerun", device=cfg.device,
@@ -587,7 +669,7 @@ def run(cfg: DemoConfig, log: Log | None = None, start: Start | None = None) -> 
         stats = cell_stats(df)
         table_md = (tmp / "report" / "table.md").read_text()
         wall = time.perf_counter() - t0
-        facts = _facts(cfg, b, data_meta, dataset, cvae_figs, params, walls, skipped, wall, rerun_run, rerun_k,
+        facts = _facts(cfg, b, metas, params, walls, skipped, wall, rerun_run, rerun_k,
                        rerun_folder / "rollouts.rrd")
         sentence = write_report(tmp, cfg, b, df, stats, table_md, facts)
         write_json(tmp / "manifest.json", make_manifest("demo", config, inputs=inputs, wall_s=wall,
@@ -598,25 +680,36 @@ def run(cfg: DemoConfig, log: Log | None = None, start: Start | None = None) -> 
     return result
 
 
-def _facts(cfg: DemoConfig, b: Budget, data_meta: dict, dataset: Path, cvae_figs: dict, params: dict,
+def _facts(cfg: DemoConfig, b: Budget, metas: dict[str, tuple[dict, Path, dict]], params: dict,
            walls: dict, skipped: dict, wall: float, rerun_run: Path, rerun_k: int, rrd: Path) -> dict:
     import os  # noqa: PLC0415
 
-    prov = data_meta.get("provenance", {})
     n_params = sorted(set(params.values()))
     net = (f"U-Net, down_dims {','.join(map(str, b.down_dims))}" if b.net == "unet"
            else f"residual MLP, width {b.hidden}, {b.depth} blocks")
-    if cfg.setting == "door-scripted":
-        data_line = (f"Demonstrations: the scripted door expert, {prov.get('episodes_kept')} successful episodes "
-                     f"kept of {prov.get('episodes_tried')} tried (only successes are recorded), "
-                     f"{data_meta.get('num_steps')} steps, dataset {dataset}.")
-    else:
-        data_line = (f"Demonstrations: the DAPG human demos {prov.get('path')}, {data_meta.get('num_episodes')} "
-                     f"episodes, {data_meta.get('num_steps')} steps, dataset {dataset}.")
+    data_lines, cvae_params = [], []
+    for task, (data_meta, dataset, cvae_figs) in metas.items():
+        prov = data_meta.get("provenance", {})
+        cvae_params.append(cvae_figs.get("params", 0))
+        if cfg.setting == "door-scripted":
+            data_lines.append(f"Demonstrations: the scripted door expert, {prov.get('episodes_kept')} successful "
+                              f"episodes kept of {prov.get('episodes_tried')} tried (only successes are recorded), "
+                              f"{data_meta.get('num_steps')} steps, dataset {dataset}.")
+        elif cfg.setting == "door-human":
+            data_lines.append(f"Demonstrations: the DAPG human demos {prov.get('path')}, "
+                              f"{data_meta.get('num_episodes')} episodes, {data_meta.get('num_steps')} steps, "
+                              f"dataset {dataset}.")
+        else:
+            rate = data_meta.get("success_rate")
+            data_lines.append(f"{task}: {data_meta.get('num_episodes')} rollouts of the DAPG expert "
+                              f"{prov.get('policy')} with its own action noise (expert success in them "
+                              f"{rate if rate is None else f'{rate:.2f}'}), {data_meta.get('num_steps')} steps, "
+                              f"dataset {dataset}.")
     load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
     lines = [
-        data_line,
-        f"CVAE: {cvae_figs.get('params', 0):,} parameters, {b.cvae_steps} steps, batch {b.batch_size}.",
+        *data_lines,
+        f"CVAE: {', '.join(f'{p:,}' for p in sorted(set(cvae_params)))} parameters, {b.cvae_steps} steps, "
+        f"batch {b.batch_size}.",
         f"Networks: the same {net} for every method, "
         f"{', '.join(f'{p:,}' for p in n_params)} parameters; {b.train_steps} steps, batch {b.batch_size}, "
         f"peak lr {b.lr:g} ({b.warmup_steps} warm-up steps, cosine decay); window obs {b.obs_horizon} / "

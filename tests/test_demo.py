@@ -101,3 +101,48 @@ def test_tiny_demo_end_to_end_then_skipped(workdirs):
     assert second.exit_code == 0, second.output
     assert "all of them" in second.output, second.output
     assert {p: p.stat().st_mtime_ns for p in runs.rglob("manifest.json")} == stamps
+
+
+def _tables(md: str) -> dict[str, list[str]]:
+    """{task heading: column labels} of every '## TASK (...)' table in a report's table.md."""
+    out, task = {}, None
+    for line in md.splitlines():
+        if line.startswith("## "):
+            task = line[3:].split(" (")[0]
+        elif line.startswith("| K |") and task:
+            out[task] = [c.strip() for c in line.strip("|").split("|")][1:]
+    return out
+
+
+@pytest.mark.slow
+def test_tiny_adroit_expert_demo_covers_each_task(shared_data, workdirs):
+    """`--setting adroit-expert`: DAPG expert rollouts per task; the heuristic only where one exists."""
+    _, runs = workdirs
+    app = load_commands()
+    out = runs / "expert"
+    res = CliRunner().invoke(app, ["demo", "--setting", "adroit-expert", "--budget", "tiny", "--policies",
+                                   str(shared_data / "adroit" / "dapg_policies"), "--tasks",
+                                   "adroit-door,adroit-pen", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    tables = _tables((out / "report" / "table.md").read_text())
+    assert set(tables) == {"adroit-door", "adroit-pen"}
+    assert "BRIDGeR / Heuristic / Power3" in tables["adroit-door"]
+    assert "BRIDGeR / Heuristic / Power3" not in tables["adroit-pen"]
+    for labels in tables.values():
+        assert {"BRIDGeR / CVAE / Power3", "BRIDGeR / CVAE / Linear", "Residual / CVAE", "DDIM"} <= set(labels)
+    stats = json.loads((out / "stats.json").read_text())
+    assert {c["task"] for c in stats["cells"]} == {"adroit-door", "adroit-pen"}
+    for task in ("door", "pen"):
+        meta = json.loads((runs.parent / "datasets" / f"demo-adroit-expert-tiny-{task}" / "meta.json").read_text())
+        assert meta["num_episodes"] == 2 and meta["provenance"]["policy"].endswith(f"{task}-v0.pickle")
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--setting", "adroit-expert"], "--policies"),
+    (["--setting", "adroit-expert", "--policies", "/nonexistent"], "no such folder"),
+    (["--setting", "adroit-expert", "--policies", ".", "--tasks", "kitchen"], "--tasks"),
+])
+def test_adroit_expert_bad_input_exits_2(workdirs, args, message):
+    res = CliRunner().invoke(load_commands(), ["demo", "--budget", "tiny", *args])
+    assert res.exit_code == 2, res.output
+    assert message in res.output
