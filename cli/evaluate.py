@@ -42,23 +42,28 @@ def evaluate(
     pred_horizon: Optional[int] = typer.Option(None, help="bare sources: actions per chunk"),
     action_horizon: Optional[int] = typer.Option(None, help="bare sources: actions executed per chunk"),
     threads: Optional[int] = typer.Option(None, help="torch intra-op threads (default on CPU: 1)"),
+    grasps: int = typer.Option(100, help="task grasp: grasps generated per object and seed"),
+    split: str = typer.Option("test,unseen", help="task grasp: object splits, comma list of train, test, unseen"),
     overwrite: bool = typer.Option(False, help="replace an existing output folder"),
 ) -> None:
-    """Roll out a trained run (or a bare source, K = 0) and write episodes.parquet, summary.json."""
+    """Roll out a trained run (or a bare source, K = 0) and write episodes.parquet, summary.json.
+    On a grasp run (or --task grasp --dataset D): N grasps per object, MuJoCo-tested, with EMD."""
     from stages import evaluate as stage  # noqa: PLC0415
 
     cfg = stage.EvalConfig(target=target, task=task, steps=_ints(steps, "--steps"), episodes=episodes,
                            seeds=_ints(seeds, "--seeds"), envs=envs, rerun=rerun, rerun_episodes=rerun_episodes,
                            camera_every=camera_every, dataset=dataset, out=out, device=device,
                            obs_horizon=obs_horizon, pred_horizon=pred_horizon, action_horizon=action_horizon,
-                           torch_threads=threads, overwrite=overwrite)
+                           torch_threads=threads, grasps=grasps,
+                           splits=tuple(x for x in split.replace(" ", "").split(",") if x), overwrite=overwrite)
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                   TextColumn("success {task.fields[rate]}"), TimeElapsedColumn(), TimeRemainingColumn(),
                   console=Console(stderr=True), transient=True) as bar:
         job = bar.add_task("episodes", total=None, rate="-")
 
-        def progress(result, done, total, successes):
-            bar.update(job, completed=done, total=total, rate=f"{successes / done:.2f}")
+        def progress(result, done, total, successes):  # grasp: result None, successes = the rate
+            rate = successes if result is None else successes / done
+            bar.update(job, completed=done, total=total, rate=f"{rate:.2f}")
 
         folder = stage.run(cfg, progress=progress)
     import json  # noqa: PLC0415
@@ -66,6 +71,11 @@ def evaluate(
     summary = json.loads((folder / "summary.json").read_text())
     console.print(f"wrote {folder}")
     for k, v in summary["by_steps"].items():
+        if summary.get("task") == "grasp":
+            console.print(f"  K={k:>3}  success {v['success_mean']:.2f} ± {v['success_std']:.2f}  "
+                          f"EMD {v['emd_mean']:.3f} ± {v['emd_std']:.3f}  collided {v['collided_mean']:.2f}  "
+                          f"{v['time_per_batch_ms']:.1f} ms/batch")
+            continue
         console.print(f"  K={k:>3}  success {v['success_mean']:.2f} ± {v['success_std']:.2f}  "
                       f"return {v['return_mean']:.1f}  roughness {v['roughness_mean']:.4f}  "
                       f"{v['time_per_chunk_ms']:.1f} ms/chunk")

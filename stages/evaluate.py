@@ -64,10 +64,13 @@ class EvalConfig:
     action_horizon: int | None = None
     overwrite: bool = False
     torch_threads: int | None = None              # default on CPU: 1 (see `run`)
+    grasps: int = 100                             # task grasp: grasps per object and seed
+    splits: tuple[str, ...] = ("test", "unseen")  # task grasp: object splits (stages/grasp.py)
 
     def __post_init__(self):
         self.steps = tuple(int(k) for k in self.steps)
         self.seeds = tuple(int(s) for s in self.seeds)
+        self.splits = (self.splits,) if isinstance(self.splits, str) else tuple(self.splits)
 
 
 @dataclass
@@ -356,8 +359,14 @@ def summarize(df: pl.DataFrame, metric: str) -> dict:
 
 
 def run(cfg: EvalConfig, progress: Callable[[EpisodeResult, int, int, int], None] | None = None) -> Path:
-    """Evaluate; `progress(result, done, total, successes)` after every episode."""
+    """Evaluate; `progress(result, done, total, successes)` after every episode. A grasp run
+    or `task="grasp"` goes to stages/grasp.py (which calls progress(None, done, total, rate))."""
     t_start = time.perf_counter()
+    from stages import grasp  # noqa: PLC0415
+
+    if grasp.wants_grasp(cfg):
+        return _with_threads(cfg, lambda: grasp.evaluate(
+            cfg, None if progress is None else lambda d, t, r: progress(None, d, t, r)))
     check_config(cfg)
     device = pick_device(cfg.device)
     # One intra-op thread on CPU: the batches are small, and on a loaded machine OpenMP's
@@ -371,10 +380,20 @@ def run(cfg: EvalConfig, progress: Callable[[EpisodeResult, int, int, int], None
         torch.set_num_threads(previous)
 
 
+def _with_threads(cfg: EvalConfig, fn):
+    device = pick_device(cfg.device)
+    previous = torch.get_num_threads()
+    torch.set_num_threads(cfg.torch_threads or (1 if device.type == "cpu" else previous))
+    try:
+        return fn()
+    finally:
+        torch.set_num_threads(previous)
+
+
 def _run(cfg: EvalConfig, device: torch.device, progress, t_start: float) -> Path:
     target = resolve(cfg, device)
     final = out_folder(cfg, target)
-    resolved = {**{k: v for k, v in asdict(cfg).items() if k != "overwrite"}, "steps": list(target.steps),
+    resolved = {**{k: v for k, v in asdict(cfg).items() if k not in ("overwrite", "grasps", "splits")}, "steps": list(target.steps),
                 "device": str(device), "window": asdict(target.window), "method": target.method,
                 "source": target.source_ref}
     if final.exists() and not cfg.overwrite and manifest_is_current(final, "evaluate", resolved, target.inputs):

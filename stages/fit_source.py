@@ -1,6 +1,9 @@
 """Stage `fit-source`: a dataset's training windows -> a fitted source policy in
 $BRIDGER_RUNS/NAME/ (cvae.safetensors, config.json, normalizer.json, manifest.json).
 
+On a grasp dataset (meta task "grasp") the window is one step and the CVAE conditions on a
+PointNet encoding of the cloud, with the grasp normaliser (pipeline/grasp/model.py).
+
 Only the CVAE is fitted; "gaussian", "heuristic" and "dapg" need no fit and are named
 directly as a source ref ("dapg:PATH", ...). The run is built in a temporary folder and
 renamed into place; a run whose manifest matches this config and the dataset's files is
@@ -20,6 +23,7 @@ from pipeline.data.dataset import META_FILE, TABLE_FILE, load_meta
 from pipeline.data.steps import DataError
 from pipeline.data.windows import WindowSpec, load_training_data
 from pipeline.envs.registry import TASKS
+from pipeline.grasp.model import GRASP_WINDOW, grasp_windows, is_grasp
 from pipeline.nets import count_params
 from pipeline.sources.cvae import CvaeTrainConfig, fit_cvae, reconstruction_error, resolve_device, save_cvae
 from stages.common import StageError, atomic_dir, datasets_dir, make_manifest, manifest_is_current, runs_dir, write_json
@@ -102,6 +106,8 @@ def _check(cfg: FitSourceConfig) -> None:
 
 
 def _spec(cfg: FitSourceConfig, meta: dict) -> WindowSpec:
+    if is_grasp(meta):  # one point cloud in, one grasp out (pipeline/grasp/model.py)
+        return GRASP_WINDOW
     task = TASKS.get(meta.get("task") or "")
     default = task.horizons if task else DEFAULT_HORIZONS
     given = (cfg.obs_horizon, cfg.pred_horizon, cfg.action_horizon)
@@ -139,15 +145,17 @@ def run(cfg: FitSourceConfig, progress: Callable[[int, dict], None] | None = Non
                          f"(pass --overwrite to replace it)")
     spec = WindowSpec(config["obs_horizon"], config["pred_horizon"], config["action_horizon"])
     t0 = time.perf_counter()
+    grasp = {"points": meta["obs_dim"] // 3} if is_grasp(meta) else {}  # PointNet-conditioned CVAE
     try:
-        data = load_training_data(dataset, spec, cfg.windows, cfg.episodes, cfg.seed)
+        data = (grasp_windows(dataset, meta, cfg.windows, cfg.episodes, cfg.seed) if grasp
+                else load_training_data(dataset, spec, cfg.windows, cfg.episodes, cfg.seed))
     except (DataError, ValueError) as exc:
         raise StageError(f"{dataset}: {exc}") from exc
     train = CvaeTrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, beta=cfg.beta,
                             seed=cfg.seed, warmup_steps=min(100, max(1, cfg.steps // 10)))
     device = resolve_device(cfg.device)
     model = fit_cvae(data, train, device=device, progress=progress,
-                     latent_dim=cfg.latent_dim, hidden=cfg.hidden, depth=cfg.depth)
+                     latent_dim=cfg.latent_dim, hidden=cfg.hidden, depth=cfg.depth, **grasp)
     last = model.history[-1]
     figures = {"params": count_params(model), "windows": len(data), "final_loss": last["loss"],
                "final_recon": last["recon"], "final_kl": last["kl"],

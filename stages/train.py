@@ -49,6 +49,7 @@ from pipeline.checkpoint import CheckpointError, load_train_state, save_run, sav
 from pipeline.data.dataset import TABLE_FILE, load_meta
 from pipeline.data.steps import DataError
 from pipeline.data.windows import WindowDataset, WindowSpec, load_training_data
+from pipeline.grasp.model import grasp_windows, is_grasp
 from pipeline.nets import NETS as NET_KINDS
 from pipeline.nets import build_net, count_params
 from pipeline.sources.base import Source, SourceContext, make_source
@@ -59,7 +60,7 @@ from stages.common import (StageError, source_code_inputs, atomic_dir, make_mani
                            sha256_file, write_json)
 from stages.datasets import dataset_folder
 
-NETS = ("unet", "mlp")
+NETS = ("unet", "mlp", "pointnet")  # pointnet: grasp datasets (PointNet encoder + MLP)
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 # options that change how a run is carried out, not what it computes
 RUNTIME_FIELDS = ("device", "threads", "checkpoint_every", "resume", "overwrite")
@@ -235,13 +236,18 @@ def _window(cfg: TrainRunConfig) -> WindowSpec:
 def _load_data(folder: Path, meta: dict, cfg: TrainRunConfig, spec: WindowSpec) -> WindowDataset:
     if cfg.episodes is not None and not 1 <= cfg.episodes <= meta["num_episodes"]:
         raise StageError(f"--episodes {cfg.episodes}: {folder} has {meta['num_episodes']} episodes")
+    def load(**kw):
+        if is_grasp(meta):  # grasp normaliser: isotropic points, min-max grasps
+            return grasp_windows(folder, meta, **kw)
+        return load_training_data(folder, spec, **kw)
+
     try:
-        data = load_training_data(folder, spec, episodes=cfg.episodes, seed=cfg.seed)
+        data = load(episodes=cfg.episodes, seed=cfg.seed)
         if cfg.windows is not None:
             if not 1 <= cfg.windows <= len(data):
                 raise StageError(f"--windows {cfg.windows}: {folder} gives {len(data)} windows "
                                  f"with these horizons{' and --episodes' if cfg.episodes else ''}")
-            data = load_training_data(folder, spec, windows=cfg.windows, episodes=cfg.episodes, seed=cfg.seed)
+            data = load(windows=cfg.windows, episodes=cfg.episodes, seed=cfg.seed)
     except (DataError, KeyError) as exc:
         raise StageError(f"{folder}: {exc}") from None
     return data
@@ -378,6 +384,9 @@ def train_and_save(cfg: TrainRunConfig, progress: Progress | None = None) -> Tra
         meta = load_meta(folder)
     except DataError as exc:
         raise StageError(str(exc)) from None
+    if is_grasp(meta):  # one cloud in, one grasp out, PointNet-conditioned net (stages/grasp.py)
+        from stages.grasp import grasp_train_config  # noqa: PLC0415
+        cfg = grasp_train_config(cfg)
     pcfg = _policy_config(cfg)
     tcfg = _train_config(cfg, dist)
     spec = _window(cfg)
@@ -496,7 +505,8 @@ def _write_run(plan: Plan, policy: Policy, trainer: Trainer, history: list[dict]
     run_config = {
         "window": asdict(plan.spec), "obs_dim": meta["obs_dim"], "action_dim": meta["action_dim"],
         "task": meta.get("task"), "env_id": meta.get("env_id"), "dataset": folder.name,
-        "dataset_path": str(folder.resolve()), "source": plan.source_ref, "cond": "obs_window_flat",
+        "dataset_path": str(folder.resolve()), "source": plan.source_ref,
+        "cond": "pointnet" if is_grasp(meta) else "obs_window_flat",
         "train": plan.train_cfg.to_dict(), "ema": trainer.ema.schedule if trainer.ema else None,
         "run": plan.identity,
     }

@@ -16,13 +16,15 @@ import torch.nn as nn
 
 from .ema import EMA, ema_decay
 from .mlp import MLPConfig, MLPNet
+from .pointnet import PointNetEncoder, PointNetMLPConfig, PointNetMLPNet
 from .unet import TemporalUnet, UnetConfig
 
-NETS = {"mlp": (MLPConfig, MLPNet), "unet": (UnetConfig, TemporalUnet)}
+NETS = {"mlp": (MLPConfig, MLPNet), "unet": (UnetConfig, TemporalUnet),
+        "pointnet": (PointNetMLPConfig, PointNetMLPNet)}  # point-cloud cond (pointnet.py)
 
 
 def build_net(kind: str, **kwargs) -> nn.Module:
-    """"mlp" | "unet" and the fields of its config (MLPConfig, UnetConfig)."""
+    """"mlp" | "unet" | "pointnet" and the fields of its config (MLPConfig, UnetConfig)."""
     if kind not in NETS:
         raise ValueError(f"kind: expected one of {sorted(NETS)}, got {kind!r}")
     config_cls, net_cls = NETS[kind]
@@ -37,4 +39,4 @@ def count_params(net: nn.Module, trainable_only: bool = False) -> int:
     return sum(p.numel() for p in net.parameters() if p.requires_grad or not trainable_only)
 
 
-__all__ = ["EMA", "ema_decay", "MLPConfig", "MLPNet", "UnetConfig", "TemporalUnet", "build_net", "count_params"]
+__all__ = ["EMA", "ema_decay", "MLPConfig", "MLPNet", "PointNetEncoder", "PointNetMLPConfig", "PointNetMLPNet", "UnetConfig", "TemporalUnet", "build_net", "count_params"]

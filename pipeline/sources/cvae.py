@@ -56,15 +56,29 @@ class CvaeConfig:
     latent_dim: int = 32
     hidden: int = 512
     depth: int = 2
+    # point-cloud observations (grasp datasets): points > 0 encodes the last observation,
+    # `points` x 3 flattened, with a PointNet (pipeline/nets/pointnet.py) into point_embed
+    # features that replace the flat observation in the encoder's and decoder's inputs
+    points: int = 0
+    point_widths: tuple[int, ...] = (32, 64, 128)
+    point_embed: int = 64
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "point_widths", tuple(int(w) for w in self.point_widths))
         for f in fields(self):
+            if f.name in ("points", "point_widths"):
+                continue
             if getattr(self, f.name) < 1:
                 raise ValueError(f"cvae: {f.name} must be >= 1, got {getattr(self, f.name)}")
+        if self.points < 0 or (self.points and (self.points * 3 != self.obs_dim or not self.point_widths
+                                                or min(self.point_widths) < 1)):
+            raise ValueError(f"cvae: points {self.points} needs obs_dim = 3 x points ({self.obs_dim}) "
+                             f"and positive point_widths {self.point_widths}")
 
     @property
     def obs_flat(self) -> int:
-        return self.obs_horizon * self.obs_dim
+        """Width of the observation feature the MLPs see."""
+        return self.point_embed if self.points else self.obs_horizon * self.obs_dim
 
     @property
     def action_flat(self) -> int:
@@ -106,14 +120,23 @@ class Cvae(nn.Module):
         self.cfg = cfg
         self.encoder = _mlp(cfg.action_flat + cfg.obs_flat, cfg.hidden, cfg.depth, 2 * cfg.latent_dim)
         self.decoder = _mlp(cfg.latent_dim + cfg.obs_flat, cfg.hidden, cfg.depth, cfg.action_flat)
+        if cfg.points:
+            from pipeline.nets.pointnet import PointNetEncoder  # noqa: PLC0415
+            self.points_encoder = PointNetEncoder(cfg.point_widths, cfg.point_embed)
+
+    def features(self, obs: Tensor) -> Tensor:
+        """obs (B, To, O) -> (B, obs_flat): flattened, or the PointNet encoding of the last cloud."""
+        if self.cfg.points:
+            return self.points_encoder(obs[:, -1].reshape(obs.shape[0], self.cfg.points, 3))
+        return obs.flatten(1)
 
     def encode(self, action: Tensor, obs: Tensor) -> tuple[Tensor, Tensor]:
-        h = self.encoder(torch.cat([action.flatten(1), obs.flatten(1)], 1))  # (B, 2Z)
+        h = self.encoder(torch.cat([action.flatten(1), self.features(obs)], 1))  # (B, 2Z)
         mu, logvar = h.chunk(2, dim=1)
         return mu, logvar.clamp(-10.0, 10.0)
 
     def decode(self, z: Tensor, obs: Tensor) -> Tensor:
-        out = self.decoder(torch.cat([z, obs.flatten(1)], 1))  # (B, H*A)
+        out = self.decoder(torch.cat([z, self.features(obs)], 1))  # (B, H*A)
         return out.view(-1, self.cfg.pred_horizon, self.cfg.action_dim)
 
     def loss(self, action: Tensor, obs: Tensor, beta: float,

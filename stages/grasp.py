@@ -1,0 +1,393 @@
+"""The grasp task's pieces of the train and evaluate stages (paper §V, grasp generation).
+
+Training (`grasp_train_config`): a grasp dataset (meta task "grasp") always trains with one
+observation, one predicted action (WindowSpec(1, 1, 1)) and the PointNet-conditioned MLP
+(net kind "pointnet", pipeline/nets/pointnet.py), whatever --net and the horizons say;
+--hidden/--depth size its MLP. The grasp normaliser is pipeline/grasp/model.py's.
+
+Evaluation (`evaluate`, reached from `bridger evaluate ... --task grasp` or any run trained
+on a grasp dataset): for every object of the chosen splits and every seed, generate N grasps
+from the object's point cloud (a bare source: its samples, K = 0; a run: the source's
+samples refined in K steps), test each in MuJoCo (pipeline.grasp.dataset.tester_for), and
+measure the EMD to the object's labelled-good grasps with the grasp-literature cost
+(translation distance + 1 − cos of the relative rotation angle; exact assignment,
+pipeline.grasp.se3.emd). When the object has fewer good grasps than N, both sets are cut
+to the smaller size (the first m generated, m of the dataset's drawn at random, seeded).
+
+Output folder (default RUN/eval, or $BRIDGER_RUNS/eval-grasp-SOURCE), written atomically:
+    episodes.parquet  one row per (K, seed, object): task, method, source, interpolant, steps,
+                      seed, object, category, split, success_rate, emd, collided, grasps,
+                      time_per_batch_ms (generating the N grasps, not testing them)
+    summary.json      per K, overall and per split: success and EMD mean ± std over seeds
+                      (std ddof 0 of the per-seed means over objects), collided fraction
+    manifest.json     resolved config, input hashes, wall time, headline figures
+    grasps.rrd        with rerun: the first `rerun_episodes` objects of the first seed: the
+                      object's points and every diffusion-step intermediate set of grasps
+                      (a gripper line strip each) on the `diffusion_step` timeline
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+import time
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import torch
+
+from pipeline.grasp.model import GRASP_TASK, GRASP_WINDOW, actions_to_poses, grasp_normalizer, points_to_obs
+from pipeline.grasp.se3 import emd
+from pipeline.training import seed_for
+from stages.common import (StageError, atomic_dir, datasets_dir, make_manifest, manifest_is_current, runs_dir,
+                           write_json)
+
+SPLITS = ("train", "test", "unseen")
+COLUMNS = ("task", "method", "source", "interpolant", "steps", "seed", "object", "category", "split",
+           "success_rate", "emd", "collided", "grasps", "time_per_batch_ms")
+_SCHEMA = {"task": pl.Utf8, "method": pl.Utf8, "source": pl.Utf8, "interpolant": pl.Utf8, "steps": pl.Int64,
+           "seed": pl.Int64, "object": pl.Utf8, "category": pl.Utf8, "split": pl.Utf8,
+           "success_rate": pl.Float64, "emd": pl.Float64, "collided": pl.Float64, "grasps": pl.Int64,
+           "time_per_batch_ms": pl.Float64}
+RRD_FILE = "grasps.rrd"
+
+
+# ---- training ------------------------------------------------------------------------------------
+def grasp_train_config(cfg):
+    """A TrainRunConfig for a grasp dataset: horizons 1/1/1 and the "pointnet" net."""
+    return dataclasses.replace(cfg, obs_horizon=GRASP_WINDOW.obs_horizon, pred_horizon=GRASP_WINDOW.pred_horizon,
+                               action_horizon=GRASP_WINDOW.action_horizon, net="pointnet")
+
+
+# ---- data access (the data side's pipeline/grasp/dataset.py) -------------------------------------
+def _data_module():
+    try:
+        from pipeline.grasp import dataset  # noqa: PLC0415
+    except ImportError as exc:
+        raise StageError(f"grasp evaluation needs pipeline/grasp/dataset.py ({exc})") from None
+    return dataset
+
+
+def _dataset_folder(name: str | None, conf: dict | None = None) -> Path:
+    candidates = []
+    if name:
+        candidates += [datasets_dir() / name, Path(name)]
+    elif conf:
+        if conf.get("dataset_path"):
+            candidates.append(Path(str(conf["dataset_path"])))
+        if conf.get("dataset"):
+            candidates += [datasets_dir() / str(conf["dataset"]), Path(str(conf["dataset"]))]
+    for c in candidates:
+        if (c / "meta.json").is_file():
+            return c
+    if not candidates:
+        raise StageError("--dataset: a bare grasp source needs the grasp dataset to evaluate on")
+    raise StageError(f"--dataset {name or conf.get('dataset')!r}: no meta.json in "
+                     + " or ".join(str(c) for c in candidates))
+
+
+def _meta(folder: Path) -> dict:
+    try:
+        meta = json.loads((folder / "meta.json").read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise StageError(f"{folder / 'meta.json'}: cannot read ({exc})") from None
+    if meta.get("task") != GRASP_TASK:
+        raise StageError(f"{folder / 'meta.json'}: task is {meta.get('task')!r}, not a grasp dataset")
+    return meta
+
+
+# ---- dispatch --------------------------------------------------------------------------------------
+def run_task(target: str) -> str | None:
+    """The task a run folder was trained for (None when `target` is not a run)."""
+    for candidate in (Path(target), runs_dir() / target):
+        if (candidate / "config.json").is_file():
+            try:
+                return json.loads((candidate / "config.json").read_text()).get("task") or ""
+            except (OSError, json.JSONDecodeError):
+                return ""
+    return None
+
+
+def wants_grasp(cfg) -> bool:
+    """Whether `bridger evaluate` is a grasp evaluation; a grasp run asked for another task,
+    or a non-grasp run asked for the grasp task, is a StageError."""
+    task = run_task(cfg.target)
+    if task == GRASP_TASK:
+        if cfg.task not in (None, GRASP_TASK):
+            raise StageError(f"{cfg.target}: the run was trained on a grasp dataset (task 'grasp'), "
+                             f"not for task {cfg.task!r}; evaluate it with --task grasp")
+        return True
+    if cfg.task == GRASP_TASK:
+        if task is not None:
+            raise StageError(f"{cfg.target}: the run was trained for task {task!r}, not 'grasp'")
+        return True
+    return False
+
+
+# ---- the target ------------------------------------------------------------------------------------
+@dataclasses.dataclass
+class GraspTarget:
+    kind: str                      # "run" | "source"
+    method: str
+    source_ref: str
+    interpolant: str
+    steps: tuple[int, ...]
+    normalizer: object
+    dataset: Path
+    meta: dict
+    source: object
+    policy: object = None
+    run_dir: Path | None = None
+    inputs: dict = dataclasses.field(default_factory=dict)
+
+
+def _make_source(ref: str, meta: dict, normalizer):
+    import pipeline.sources  # noqa: F401,PLC0415
+    from pipeline.sources.base import GaussianSource, SourceContext, make_source  # noqa: PLC0415
+
+    ctx = SourceContext(GRASP_TASK, meta["obs_dim"], meta["action_dim"], 1, 1, normalizer, runs_dir())
+    if ref == "gaussian":
+        return GaussianSource(ctx)
+    try:
+        return make_source(ref, ctx)
+    except StageError:
+        raise
+    except Exception as exc:  # each source kind raises its own
+        raise StageError(f"source {ref!r}: {exc}") from None
+
+
+def resolve(cfg, device: torch.device) -> GraspTarget:
+    from stages.evaluate import _check_steps, _interpolant_label  # noqa: PLC0415
+
+    folder = None
+    for candidate in (Path(cfg.target), runs_dir() / cfg.target):
+        if (candidate / "config.json").is_file():
+            folder = candidate
+            break
+    if folder is not None:
+        from pipeline.checkpoint import CheckpointError, load_run  # noqa: PLC0415
+        try:
+            loaded = load_run(folder, device=device)
+        except CheckpointError as exc:
+            raise StageError(str(exc)) from None
+        conf = loaded.config
+        ds = _dataset_folder(cfg.dataset, conf)
+        meta = _meta(ds)
+        if (conf.get("obs_dim"), conf.get("action_dim")) != (meta["obs_dim"], meta["action_dim"]):
+            raise StageError(f"{folder / 'config.json'}: obs/action dims {conf.get('obs_dim')}/"
+                             f"{conf.get('action_dim')} differ from {ds}'s {meta['obs_dim']}/{meta['action_dim']}")
+        policy = loaded.policy
+        _check_steps(policy.cfg.method, cfg.steps, policy)
+        ref = (conf.get("source") or "gaussian") if policy.cfg.uses_source else "gaussian"
+        source = _make_source(ref, meta, loaded.normalizer)
+        inputs = {n: folder / n for n in ("model.safetensors", "config.json", "normalizer.json")}
+        from stages.train import source_inputs  # noqa: PLC0415
+
+        inputs.update({"dataset_steps": ds / "steps.parquet", **source_inputs(ref, source)})
+        return GraspTarget("run", policy.cfg.method, ref, _interpolant_label(policy.cfg), tuple(cfg.steps),
+                           loaded.normalizer, ds, meta, source, policy, folder, inputs)
+    import pipeline.sources  # noqa: F401,PLC0415
+    from pipeline.sources.base import SOURCE_KINDS  # noqa: PLC0415
+
+    kind = cfg.target.partition(":")[0].partition("+")[0]
+    if kind not in SOURCE_KINDS:
+        raise StageError(f"{cfg.target!r}: neither a run folder (in {runs_dir()} or as a path) nor a source "
+                         f"(kinds: {', '.join(sorted(SOURCE_KINDS))})")
+    ds = _dataset_folder(cfg.dataset)
+    meta = _meta(ds)
+    normalizer = grasp_normalizer(meta)
+    source = _make_source(cfg.target, meta, normalizer)
+    from stages.train import source_inputs  # noqa: PLC0415  (code and a cvae:RUN's weights)
+
+    inputs = {"dataset_steps": ds / "steps.parquet", "dataset_meta": ds / "meta.json",
+              **source_inputs(cfg.target, source)}
+    return GraspTarget("source", "source", cfg.target, "", (0,), normalizer, ds, meta, source, inputs=inputs)
+
+
+def _slug(ref: str) -> str:
+    kind, _, arg = ref.partition(":")
+    return re.sub(r"[^A-Za-z0-9_.=+-]+", "-", f"{kind}-{Path(arg).name}" if arg else kind).strip("-")
+
+
+def out_folder(cfg, target: GraspTarget) -> Path:
+    if cfg.out:
+        p = Path(cfg.out)
+        return p if (p.is_absolute() or len(p.parts) > 1) else runs_dir() / p
+    if target.kind == "run":
+        return target.run_dir / "eval"
+    return runs_dir() / f"eval-grasp-{_slug(target.source_ref)}-{target.dataset.name}"
+
+
+# ---- generating and scoring ------------------------------------------------------------------------
+def generate(target: GraspTarget, points: np.ndarray, n: int, k: int, generator: torch.Generator,
+             device: torch.device, on_step=None) -> tuple[np.ndarray, float]:
+    """n grasps (n, 4, 4) for one cloud (P, 3) at K = k (0: the bare source), and the seconds
+    it took; on_step(i, poses) sees every intermediate set (i = 0 the source's)."""
+    obs = points_to_obs(points, target.normalizer, n, device)          # (n, 1, P·3)
+    callback = None
+    if on_step is not None:
+        def callback(i, t, a):  # noqa: ARG001
+            on_step(i, actions_to_poses(a, target.normalizer))
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        a0 = target.source.sample(obs, generator)                      # (n, 1, 6)
+        if target.kind == "run":
+            a = target.policy.sample(obs.reshape(n, -1), a0, k, generator, callback)
+        else:
+            a = a0
+            if callback is not None:
+                callback(0, 0.0, a0)
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    return actions_to_poses(a, target.normalizer), time.perf_counter() - t0
+
+
+def score(poses: np.ndarray, good: np.ndarray, tester, seed: int) -> dict:
+    """Success and collided fractions of `poses` under `tester`, and the EMD to `good`."""
+    res = tester.test(poses)
+    m = min(len(poses), len(good))
+    if m == 0:
+        dist = float("nan")
+    else:
+        ref = good[np.random.default_rng(seed).choice(len(good), m, replace=False)]
+        dist = emd(poses[:m], ref)
+    return {"success_rate": float(np.mean(res.success)), "collided": float(np.mean(res.collided)),
+            "emd": dist}
+
+
+# ---- Rerun ---------------------------------------------------------------------------------------
+# the gripper as two line strips in its own frame (approach +z, fingers ±x, tips at 0.1122 m)
+_GRIPPER = (np.array([[0.0, 0, 0], [0, 0, 0.066]]),
+            np.array([[-0.04, 0, 0.1122], [-0.04, 0, 0.066], [0.04, 0, 0.066], [0.04, 0, 0.1122]]))
+
+
+def gripper_strips(poses: np.ndarray) -> list[np.ndarray]:
+    """Poses (N, 4, 4) -> 2N line strips (points in the object frame), float32."""
+    out = []
+    for T in poses:
+        for strip in _GRIPPER:
+            out.append((strip @ T[:3, :3].T + T[:3, 3]).astype(np.float32))
+    return out
+
+
+class GraspRrd:
+    def __init__(self, path: Path):
+        import rerun as rr  # noqa: PLC0415
+
+        from pipeline.viz_rollout import new_rrd  # noqa: PLC0415
+        self.rr, self.rec = rr, new_rrd("bridger_grasp_eval", path)
+
+    def points(self, obj: str, points: np.ndarray) -> None:
+        self.rec.log(f"/grasp/{obj}/points", self.rr.Points3D(points.astype(np.float32), radii=0.002), static=True)
+
+    def hook(self, obj: str, k: int):
+        def on_step(i: int, poses: np.ndarray) -> None:
+            self.rec.set_time("diffusion_step", sequence=i)
+            self.rec.log(f"/grasp/{obj}/K{k}/grasps", self.rr.LineStrips3D(gripper_strips(poses), radii=0.001))
+            self.rec.log(f"/grasp/{obj}/K{k}/positions", self.rr.Points3D(poses[:, :3, 3].astype(np.float32),
+                                                                          radii=0.003))
+        return on_step
+
+    def close(self) -> None:
+        from pipeline.viz_rollout import close_rrd  # noqa: PLC0415
+        close_rrd(self.rec)
+
+
+# ---- the stage -----------------------------------------------------------------------------------
+def _check(cfg) -> tuple[str, ...]:
+    if cfg.grasps < 1:
+        raise StageError(f"--grasps: must be at least 1 (got {cfg.grasps})")
+    if not cfg.seeds:
+        raise StageError("--seeds: give at least one seed, e.g. --seeds 0,1,2")
+    splits = tuple(cfg.splits)
+    bad = [s for s in splits if s not in SPLITS]
+    if not splits or bad:
+        raise StageError(f"--split: expected a comma list of {', '.join(SPLITS)}, got {','.join(splits) or '(none)'}")
+    if cfg.rerun_episodes < 0:
+        raise StageError("--rerun-episodes must be >= 0")
+    return splits
+
+
+def summarize(df: pl.DataFrame) -> dict:
+    """Per K: overall and per split, mean ± std over seeds of the per-seed means over objects."""
+    def block(g: pl.DataFrame) -> dict:
+        per_seed = g.group_by("seed").agg(pl.col("success_rate").mean().alias("s"), pl.col("emd").mean().alias("e"),
+                                          pl.col("collided").mean().alias("c")).sort("seed")
+        s, e = per_seed["s"].to_numpy(), per_seed["e"].to_numpy()
+        return {"success_mean": float(s.mean()), "success_std": float(s.std()), "emd_mean": float(np.nanmean(e)),
+                "emd_std": float(np.nanstd(e)), "collided_mean": float(per_seed["c"].mean()),
+                "per_seed_success": s.tolist(), "per_seed_emd": e.tolist(), "objects": g["object"].n_unique(),
+                "time_per_batch_ms": float(g["time_per_batch_ms"].mean())}
+    out = {}
+    for (k,), g in sorted(df.group_by(["steps"]), key=lambda x: x[0][0]):
+        out[str(k)] = {**block(g), "by_split": {sp: block(gs) for (sp,), gs in
+                                                sorted(g.group_by(["split"]), key=lambda x: x[0][0])}}
+    return out
+
+
+def evaluate(cfg, progress=None) -> Path:
+    """The grasp evaluation of `cfg` (a stages.evaluate.EvalConfig); returns the folder.
+    progress(done, total, successes_so_far_fraction) after each object batch."""
+    from stages.evaluate import pick_device  # noqa: PLC0415
+
+    t_start = time.perf_counter()
+    splits = _check(cfg)
+    if not cfg.steps:
+        raise StageError("--steps: give at least one K, e.g. --steps 1,2,5,10")
+    device = pick_device(cfg.device)
+    target = resolve(cfg, device)
+    data = _data_module()
+    objects = [o for o in data.load_grasp_dataset(target.dataset) if o.split in splits]
+    if not objects:
+        raise StageError(f"{target.dataset}: no objects in split(s) {', '.join(splits)}")
+    final = out_folder(cfg, target)
+    resolved = {"target": cfg.target, "task": GRASP_TASK, "steps": list(target.steps), "grasps": cfg.grasps,
+                "seeds": list(cfg.seeds), "splits": list(splits), "rerun": cfg.rerun,
+                "rerun_episodes": cfg.rerun_episodes, "dataset": str(target.dataset.resolve()),
+                "device": str(device), "method": target.method, "source": target.source_ref}
+    if final.exists() and not cfg.overwrite and manifest_is_current(final, "evaluate", resolved, target.inputs):
+        return final
+    testers = {o.name: data.tester_for(target.dataset, o) for o in objects}
+    total, done = len(target.steps) * len(cfg.seeds) * len(objects), 0
+    rows = []
+    with atomic_dir(final, overwrite=cfg.overwrite) as tmp:
+        rrd = GraspRrd(tmp / RRD_FILE) if cfg.rerun else None
+        try:
+            if rrd is not None:
+                for o in objects[:cfg.rerun_episodes]:
+                    rrd.points(o.name, o.points)
+            for k in target.steps:
+                for seed in cfg.seeds:
+                    for i, o in enumerate(objects):
+                        gen = torch.Generator(device=device).manual_seed(seed_for(seed, i))
+                        hook = (rrd.hook(o.name, k) if rrd is not None and seed == cfg.seeds[0]
+                                and i < cfg.rerun_episodes else None)
+                        poses, secs = generate(target, o.points, cfg.grasps, k, gen, device, hook)
+                        sc = score(poses, np.asarray(o.grasps), testers[o.name], seed_for(seed, i, 7))
+                        rows.append((GRASP_TASK, target.method, target.source_ref, target.interpolant, int(k),
+                                     int(seed), o.name, o.category, o.split, sc["success_rate"], sc["emd"],
+                                     sc["collided"], int(cfg.grasps), 1e3 * secs))
+                        done += 1
+                        if progress is not None:
+                            progress(done, total, float(np.mean([r[9] for r in rows])))
+        finally:
+            if rrd is not None:
+                rrd.close()
+        df = pl.DataFrame(rows, schema=_SCHEMA, orient="row")
+        df.write_parquet(tmp / "episodes.parquet")
+        summary = {"task": GRASP_TASK, "method": target.method, "source": target.source_ref,
+                   "source_kind": target.source_ref.partition(":")[0], "interpolant": target.interpolant,
+                   "target": str(target.run_dir or target.source_ref), "kind": target.kind, "metric": "success",
+                   "grasps": cfg.grasps, "seeds": list(cfg.seeds), "splits": list(splits),
+                   "objects": len(objects), "dataset": str(target.dataset), "device": str(device),
+                   "by_steps": summarize(df),
+                   **({"note": "a bare source: evaluated with no refinement, K = 0"} if target.kind == "source" else {})}
+        write_json(tmp / "summary.json", summary)
+        figures = {f"success_K{k}": v["success_mean"] for k, v in summary["by_steps"].items()}
+        figures.update({f"emd_K{k}": v["emd_mean"] for k, v in summary["by_steps"].items()})
+        write_json(tmp / "manifest.json", make_manifest("evaluate", resolved, inputs=target.inputs, figures=figures,
+                                                        wall_s=time.perf_counter() - t_start))
+    return final

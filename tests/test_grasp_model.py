@@ -1,0 +1,309 @@
+"""The grasp model side: PointNet encoder, grasp sources, training all three methods on a grasp
+dataset, the grasp evaluation (rows, EMD, Rerun), the report, and bad input."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import types
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pytest
+import torch
+
+from pipeline.checkpoint import load_run
+from pipeline.data.dataset import build_meta, write_dataset
+from pipeline.data.steps import Episode, Steps
+from pipeline.grasp.heuristic import GRIPPER_DEPTH
+from pipeline.grasp.model import grasp_normalizer, points_to_obs, poses_to_actions
+from pipeline.grasp.mujoco_test import GraspTester
+from pipeline.grasp.se3 import emd, pose_from_vec, pose_to_vec
+from pipeline.nets import PointNetEncoder, build_net
+from tests.cli import invoke
+
+RERUN = Path(__file__).resolve().parent.parent / ".venv" / "bin" / "rerun"
+P = 64
+BOXES = {  # name: (half sizes, category, split)
+    "box-a": ((0.02, 0.02, 0.025), "box", "train"),
+    "box-b": ((0.018, 0.025, 0.02), "box", "test"),
+    "box-c": ((0.025, 0.015, 0.022), "slab", "unseen"),
+}
+
+
+# --- a tiny grasp dataset in the data side's layout ---------------------------------------------
+def _surface(half, n, rng):
+    """n points on a box's surface (centred at the origin)."""
+    half = np.asarray(half)
+    pts = rng.uniform(-1, 1, (n, 3)) * half
+    axis = rng.integers(0, 3, n)
+    pts[np.arange(n), axis] = np.sign(rng.uniform(-1, 1, n)) * half[axis]
+    return pts
+
+
+def _top_down(yaw, height=0.0):
+    """A grasp from above: approach -z world, fingertips at the box centre (+height)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    x, z = np.array([c, s, 0.0]), np.array([0.0, 0.0, -1.0])
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2] = x, np.cross(z, x), z
+    T[:3, 3] = np.array([0, 0, height]) - GRIPPER_DEPTH * z
+    return T
+
+
+def make_tiny_grasp_dataset(folder: Path, grasps: int = 12, seed: int = 0) -> Path:
+    """Three boxes, each with `grasps` top-down grasps labelled good by the MuJoCo test."""
+    rng = np.random.default_rng(seed)
+    folder.mkdir(parents=True)
+    (folder / "objects").mkdir()
+    episodes, objects = [], []
+    for e, (name, (half, category, split)) in enumerate(BOXES.items()):
+        pts = _surface(half, P, rng)
+        pts -= pts.mean(0)  # the centred frame
+        tester = GraspTester.box(half, mass=0.1)
+        cand = np.stack([_top_down(y, h) for y, h in zip(rng.uniform(0, np.pi, 3 * grasps),
+                                                        rng.uniform(-0.008, 0.008, 3 * grasps))])
+        ok = tester.test(cand).success
+        good = cand[ok][:grasps]
+        assert len(good) == grasps, (name, ok.sum())
+        spec = {"kind": "box", "half_size": list(half), "mass": 0.1}
+        (folder / "objects" / f"{name}.json").write_text(json.dumps(spec))
+        episodes.append(Episode.build(np.repeat(pts.reshape(1, -1), grasps, 0), pose_to_vec(good),
+                                      success=np.ones(grasps, bool), where=name))
+        objects.append({"episode": e, "name": name, "category": category, "split": split, "source": "test",
+                        "spec": f"objects/{name}.json", "mass": 0.1, "grasps_tested": 3 * grasps,
+                        "grasps_good": grasps})
+    steps = Steps.from_episodes(episodes, fps=1.0)
+    meta = build_meta(steps, folder.name, 1.0, {"source": "tests"}, task="grasp")
+    meta["grasp"] = {"num_points": P, "frame": "centred", "objects": objects}
+    write_dataset(folder, steps, meta)
+    return folder
+
+
+@dataclass
+class _Obj:
+    name: str
+    category: str
+    split: str
+    points: np.ndarray
+    grasps: np.ndarray
+    spec: dict
+    mass: float
+
+
+def _fake_data_module():
+    """Stands in for pipeline/grasp/dataset.py (the data side) on the box specs written above,
+    while that module is absent."""
+    from pipeline.data.dataset import load_meta, load_steps
+
+    def load_grasp_dataset(folder):
+        folder = Path(folder)
+        meta, steps = load_meta(folder), load_steps(folder)
+        out = []
+        for o in meta["grasp"]["objects"]:
+            rows = steps.episode_index == o["episode"]
+            out.append(_Obj(o["name"], o["category"], o["split"],
+                            steps.observation[rows][0].reshape(-1, 3).astype(np.float32),
+                            pose_from_vec(steps.action[rows].astype(np.float64)),
+                            json.loads((folder / o["spec"]).read_text()), o["mass"]))
+        return out
+
+    def tester_for(folder, obj, config=None):
+        return GraspTester.box(obj.spec["half_size"], mass=obj.mass, config=config)
+
+    mod = types.ModuleType("pipeline.grasp.dataset")
+    mod.load_grasp_dataset, mod.tester_for = load_grasp_dataset, tester_for
+    return mod
+
+
+@pytest.fixture()
+def grasp_data(workdirs, monkeypatch):
+    """The tiny box dataset, read through _fake_data_module (its box specs are this file's)."""
+    fake = _fake_data_module()
+    monkeypatch.setitem(sys.modules, "pipeline.grasp.dataset", fake)
+    import pipeline.grasp as pkg
+    monkeypatch.setattr(pkg, "dataset", fake, raising=False)
+    return make_tiny_grasp_dataset(workdirs[0] / "tiny-grasp")
+
+
+# --- the encoder -----------------------------------------------------------------------------------
+@pytest.mark.parametrize("global_concat", [True, False])
+def test_pointnet_is_permutation_invariant(global_concat):
+    torch.manual_seed(0)
+    enc = PointNetEncoder((16, 32), 24, global_concat=global_concat)
+    pts = torch.randn(3, 50, 3)
+    perm = torch.randperm(50)
+    a, b = enc(pts), enc(pts[:, perm])
+    assert a.shape == (3, 24)
+    torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
+    assert not torch.allclose(enc(pts)[0], enc(pts * 1.5)[0])  # it does see the shape
+
+
+def test_pointnet_net_follows_the_common_interface():
+    net = build_net("pointnet", action_dim=6, horizon=1, cond_dim=3 * 20, hidden=32, depth=1,
+                    point_widths=(8, 16), embed_dim=16, heads=("v", "s"))
+    out = net(torch.randn(4, 1, 6), torch.rand(4), torch.randn(4, 60))
+    assert set(out) == {"v", "s"} and out["v"].shape == (4, 1, 6)
+    from pipeline.checkpoint import net_spec
+    spec = json.loads(json.dumps(net_spec(net)))
+    assert build_net(spec.pop("kind"), **spec).cfg == net.cfg
+    with pytest.raises(ValueError, match="cond_dim"):
+        build_net("pointnet", action_dim=6, horizon=1, cond_dim=61)
+
+
+# --- sources -----------------------------------------------------------------------------------------
+def test_grasp_heuristic_points_at_the_centre(grasp_data):
+    import pipeline.sources  # noqa: F401
+    from pipeline.data.dataset import load_meta
+    from pipeline.sources.base import SourceContext, make_source
+    from pipeline.grasp.model import actions_to_poses
+
+    meta = load_meta(grasp_data)
+    norm = grasp_normalizer(meta)
+    ctx = SourceContext("grasp", meta["obs_dim"], 6, 1, 1, norm, None)
+    src = make_source("heuristic", ctx)
+    assert type(src).__name__ == "GraspHeuristicSource"
+    assert type(make_source("grasp-heuristic", ctx)).__name__ == "GraspHeuristicSource"
+    pts = np.random.default_rng(0).normal(0, 0.02, (P, 3))
+    pts -= pts.mean(0)
+    obs = points_to_obs(pts, norm, 200)
+    a = src.sample(obs, torch.Generator().manual_seed(0))
+    assert a.shape == (200, 1, 6)
+    T = actions_to_poses(a, norm)
+    to_centre = -T[:, :3, 3] / np.linalg.norm(T[:, :3, 3], axis=1, keepdims=True)
+    np.testing.assert_allclose(np.einsum("ni,ni->n", T[:, :3, 2], to_centre), 1.0, atol=1e-5)
+    r = np.linalg.norm(pts, axis=1).mean() + 0.5 / 8
+    np.testing.assert_allclose(np.linalg.norm(T[:, :3, 3], axis=1), r, rtol=1e-4)
+    b = src.sample(obs, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(a, b)
+
+
+def test_grasp_normalizer_is_isotropic_on_points(grasp_data):
+    from pipeline.data.dataset import load_meta
+    meta = load_meta(grasp_data)
+    norm = grasp_normalizer(meta)
+    assert np.ptp(norm.obs.low) == 0 and np.ptp(norm.obs.high) == 0 and norm.obs.high[0] > 0
+    assert np.allclose(norm.action.low, meta["stats"]["action"]["min"])
+
+
+# --- training all three methods ----------------------------------------------------------------------
+TINY = ["--steps", 6, "--batch-size", 8, "--hidden", 32, "--depth", 1, "--warmup-steps", 2, "--log-every", 2,
+        "--device", "cpu"]
+
+
+def _train(name, *args):
+    r = invoke("train", "tiny-grasp", "--out", name, *TINY, *args)
+    assert r.exit_code == 0, r.output
+    return name
+
+
+def test_each_method_trains_and_reloads_to_the_same_grasps(grasp_data, workdirs):
+    from stages import grasp as stage
+    from stages.evaluate import EvalConfig
+
+    runs = {"bridger-power": _train("g-bp", "--source", "heuristic"),
+            "bridger-linear": _train("g-bl", "--source", "gaussian", "--interpolant", "linear"),
+            "ddim": _train("g-dd", "--method", "ddim"),
+            "residual": _train("g-res", "--method", "residual", "--source", "heuristic")}
+    for name in runs.values():
+        conf = json.loads((workdirs[1] / name / "config.json").read_text())
+        assert conf["net"]["kind"] == "pointnet" and conf["window"]["pred_horizon"] == 1
+        assert conf["task"] == "grasp" and conf["cond"] == "pointnet"
+        pts = np.random.default_rng(1).normal(0, 0.02, (P, 3)).astype(np.float32)
+        outs = []
+        for _ in range(2):
+            target = stage.resolve(EvalConfig(target=name, steps=(2,)), torch.device("cpu"))
+            poses, _ = stage.generate(target, pts, 5, 2, torch.Generator().manual_seed(3), torch.device("cpu"))
+            outs.append(poses)
+        assert outs[0].shape == (5, 4, 4)
+        np.testing.assert_array_equal(outs[0], outs[1])
+    assert load_run(workdirs[1] / "g-dd").policy.cfg.method == "ddim"
+
+
+def test_fit_cvae_on_a_grasp_dataset_and_use_it(grasp_data, workdirs):
+    r = invoke("fit-source", "tiny-grasp", "--kind", "cvae", "--steps", 5, "--batch-size", 8, "--hidden", 16,
+               "--latent-dim", 4, "--device", "cpu")
+    assert r.exit_code == 0, r.output
+    conf = json.loads((workdirs[1] / "cvae-tiny-grasp" / "config.json").read_text())
+    assert conf["model"]["points"] == P and conf["window"]["pred_horizon"] == 1
+    _train("g-cvae", "--source", "cvae:cvae-tiny-grasp")
+
+
+# --- evaluation ----------------------------------------------------------------------------------------
+def test_scoring_the_dataset_grasps_gives_emd_zero_and_their_labels(grasp_data):
+    from stages import grasp as stage
+    objs = stage._data_module().load_grasp_dataset(grasp_data)
+    for o in objs:
+        tester = stage._data_module().tester_for(grasp_data, o)
+        sc = stage.score(o.grasps[::-1].copy(), o.grasps, tester, seed=0)
+        assert sc["emd"] == pytest.approx(0.0, abs=1e-9)
+        assert sc["success_rate"] == 1.0 and sc["collided"] == 0.0  # every one was labelled good
+        far = o.grasps.copy()
+        far[:, :3, 3] += [0.3, 0, 0]  # 30 cm away, same rotations: EMD = 0.3 and none holds
+        sc = stage.score(far, o.grasps, tester, seed=0)
+        assert sc["emd"] == pytest.approx(0.3, abs=1e-9) and sc["success_rate"] == 0.0
+    # the emd with rotation: a half-turn about the approach axis costs 1 - cos(pi) = 2
+    flip = objs[0].grasps @ np.diag([-1.0, -1.0, 1.0, 1.0])
+    assert emd(flip[:1], objs[0].grasps[:1]) == pytest.approx(2.0)
+
+
+def test_evaluate_a_bare_source_and_a_run_with_rerun(grasp_data, workdirs):
+    r = invoke("evaluate", "heuristic", "--task", "grasp", "--dataset", "tiny-grasp", "--grasps", 6,
+               "--seeds", "0,1", "--split", "test,unseen", "--device", "cpu")
+    assert r.exit_code == 0, r.output
+    out = workdirs[1] / "eval-grasp-heuristic-tiny-grasp"
+    df = pl.read_parquet(out / "episodes.parquet")
+    assert tuple(df.columns) == tuple(__import__("stages.grasp", fromlist=["COLUMNS"]).COLUMNS)
+    assert df.height == 2 * 2 and set(df["steps"]) == {0} and set(df["split"]) == {"test", "unseen"}
+    assert df.null_count().sum_horizontal().item() == 0 and (df["emd"] > 0).all()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["task"] == "grasp" and set(summary["by_steps"]["0"]["by_split"]) == {"test", "unseen"}
+
+    _train("g-eval", "--source", "heuristic")
+    r = invoke("evaluate", "g-eval", "--steps", "1,3", "--grasps", 4, "--seeds", "0", "--rerun",
+               "--rerun-episodes", 1, "--device", "cpu")
+    assert r.exit_code == 0, r.output
+    ev = workdirs[1] / "g-eval" / "eval"
+    df = pl.read_parquet(ev / "episodes.parquet")
+    assert df.height == 2 * 2 and set(df["method"]) == {"bridger"} and set(df["interpolant"]) == {"power3"}
+    assert (df["time_per_batch_ms"] > 0).all()
+    rrd = ev / "grasps.rrd"
+    check = subprocess.run([RERUN, "rrd", "verify", rrd], capture_output=True, text=True, timeout=60)
+    assert check.returncode == 0, check.stderr
+    from rerun.chunk import RrdReader
+    entities, steps = set(), {}
+    for chunk in RrdReader(str(rrd)).stream().to_chunks():
+        entities.add(chunk.entity_path)
+        if "diffusion_step" in chunk.timeline_names:
+            steps.setdefault(chunk.entity_path, set()).update(
+                chunk.to_record_batch().column("diffusion_step").to_pylist())
+    obj = "box-b"  # the first object of the test split
+    assert f"/grasp/{obj}/points" in entities
+    assert steps[f"/grasp/{obj}/K1/grasps"] == {0, 1} and steps[f"/grasp/{obj}/K3/grasps"] == {0, 1, 2, 3}
+    # a second call with the same config is skipped (the manifest is current)
+    mtime = (ev / "episodes.parquet").stat().st_mtime
+    r = invoke("evaluate", "g-eval", "--steps", "1,3", "--grasps", 4, "--seeds", "0", "--rerun",
+               "--rerun-episodes", 1, "--device", "cpu")
+    assert r.exit_code == 0 and (ev / "episodes.parquet").stat().st_mtime == mtime
+
+    r = invoke("report", str(out), str(ev), "--out", str(workdirs[1] / "rep"))
+    assert r.exit_code == 0, r.output
+    text = (workdirs[1] / "rep" / "table.md").read_text()
+    assert "Seen categories" in text and "Unseen categories" in text and "EMD" in text
+    assert (workdirs[1] / "rep" / "grasp_vs_steps.png").is_file()
+
+
+def test_bad_grasp_input_exits_2(grasp_data, workdirs):
+    _train("g-bad", "--source", "gaussian")
+    r = invoke("evaluate", "g-bad", "--task", "adroit-door", "--device", "cpu")
+    assert r.exit_code == 2 and "grasp" in r.output
+    r = invoke("evaluate", "g-bad", "--steps", "0,1", "--device", "cpu")
+    assert r.exit_code == 2 and "K must be >= 1" in r.output
+    r = invoke("evaluate", "g-bad", "--split", "seen", "--device", "cpu")
+    assert r.exit_code == 2 and "--split" in r.output
+    r = invoke("evaluate", "g-bad", "--grasps", 0, "--device", "cpu")
+    assert r.exit_code == 2 and "--grasps" in r.output
+    r = invoke("evaluate", "heuristic", "--task", "grasp", "--device", "cpu")
+    assert r.exit_code == 2 and "--dataset" in r.output
