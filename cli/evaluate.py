@@ -91,5 +91,6 @@ def report(
     from stages import report as stage  # noqa: PLC0415
 
     folder = stage.run(stage.ReportConfig(inputs=tuple(inputs), out=out, overwrite=overwrite))
-    console.print(f"wrote {folder / 'table.md'} and {folder / 'success_vs_steps.png'}")
+    png = next((p for p in (folder / "success_vs_steps.png", folder / "grasp_vs_steps.png") if p.is_file()), None)
+    console.print(f"wrote {folder / 'table.md'} and {png}")
     console.print((folder / "table.md").read_text())

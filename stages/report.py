@@ -248,6 +248,15 @@ def run(cfg: ReportConfig) -> Path:
     t0 = time.perf_counter()
     if not cfg.inputs:
         raise StageError("report: give at least one evaluation folder")
+    from stages import grasp_report  # noqa: PLC0415
+
+    folders = [_eval_folder(name) for name in cfg.inputs]
+    grasp = [grasp_report.is_grasp_eval(f) for f in folders]
+    if any(grasp):  # grasp evaluations: Tables II / VI / VII (stages/grasp_report.py)
+        if not all(grasp):
+            raise StageError("report: grasp and non-grasp evaluations cannot share one report: "
+                             + ", ".join(str(f) for f, g in zip(folders, grasp) if not g))
+        return grasp_report.run(cfg, folders)
     df, summaries = load(cfg.inputs)
     c = cells(df)
     out = Path(cfg.out) if cfg.out else runs_dir() / "report"

@@ -1,0 +1,244 @@
+"""`bridger report` on grasp evaluations: tables in the layout of the paper's Tables II / VI
+(success rate) and VII (EMD), seen vs unseen categories, and a plot.
+
+Rows K (0 = the source alone, from bare-source evaluations), grouped by "Seen categories"
+(the dataset's test split: new objects of the training categories; the train split, when
+evaluated, gets its own group) and "Unseen categories" (split "unseen"); columns method /
+source (/ interpolant). A cell is mean ± std over seeds of the per-seed mean over objects.
+A second pair of tables puts BRIDGeR Power3 beside Linear (the paper's interpolant tables).
+
+Paper numbers beside ours, in parentheses, only at K ∈ {0, 5, 10} where the paper's full
+tables (table:full_grasp_success_main, table:full_grasp_emd_main, and the interpolant
+tables table:full_grasp_success_interpolant / table:full_grasp_emd_interpolant) give them,
+read from the LaTeX: ACRONYM objects tested in Isaac Gym with 100 grasps per object, not
+our procedural objects and MuJoCo test, so they show the paper's trend, not a target.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+
+from stages.common import StageError, atomic_dir, make_manifest, runs_dir, write_json
+
+# (method, source kind, interpolant) -> group -> {K: (mean, std)}; groups "seen" / "unseen"
+_COLS = [("bridger", "cvae", "power3"), ("bridger", "heuristic", "power3"), ("bridger", "gaussian", "power3"),
+         ("residual", "cvae", ""), ("residual", "heuristic", ""), ("ddim", "gaussian", "")]
+_SUCCESS_MAIN = {  # Table VI (table:full_grasp_success_main), K = 0, 5, 10, columns as _COLS
+    "seen": {0: [(.26, .02), (.06, .00), (.00, .00), (.26, .02), (.06, .00), (.00, .00)],
+             5: [(.73, .15), (.64, .17), (.56, .17), (.09, .15), (.01, .03), (.52, .24)],
+             10: [(.85, .17), (.87, .12), (.72, .27), (.09, .15), (.01, .03), (.61, .27)]},
+    "unseen": {0: [(.23, .04), (.00, .00), (.00, .00), (.23, .04), (.00, .00), (.00, .00)],
+               5: [(.48, .12), (.43, .19), (.45, .14), (.09, .15), (.01, .03), (.33, .20)],
+               10: [(.59, .31), (.61, .26), (.60, .21), (.09, .15), (.01, .03), (.38, .21)]},
+}
+_EMD_MAIN = {  # Table VII (table:full_grasp_emd_main)
+    "seen": {0: [(.66, .09), (1.21, .06), (1.45, .08), (.66, .09), (1.21, .06), (1.45, .08)],
+             5: [(.38, .03), (.36, .03), (.39, .05), (.69, .02), (1.55, .03), (1.41, .14)],
+             10: [(.38, .03), (.36, .03), (.37, .04), (.69, .02), (1.55, .03), (1.41, .14)]},
+    "unseen": {0: [(.83, .15), (1.21, .12), (1.42, .04), (.83, .15), (1.21, .12), (1.42, .04)],
+               5: [(.48, .13), (.44, .09), (.45, .09), (1.48, .06), (1.57, .06), (.73, .08)],
+               10: [(.49, .15), (.45, .11), (.44, .09), (1.48, .06), (1.57, .06), (.80, .10)]},
+}
+_LIN = [("bridger", "cvae", "linear"), ("bridger", "heuristic", "linear"), ("bridger", "gaussian", "linear")]
+_SUCCESS_LIN = {  # table:full_grasp_success_interpolant, Linear columns (K = 0 as Power3's)
+    "seen": {0: [(.26, .02), (.06, .00), (.00, .00)], 5: [(.52, .29), (.31, .28), (.30, .30)],
+             10: [(.71, .30), (.53, .27), (.68, .24)]},
+    "unseen": {0: [(.23, .04), (.00, .00), (.00, .00)], 5: [(.20, .14), (.19, .18), (.20, .14)],
+               10: [(.52, .25), (.50, .22), (.52, .25)]},
+}
+_EMD_LIN = {  # table:full_grasp_emd_interpolant, Linear columns
+    "seen": {0: [(.66, .09), (1.21, .06), (1.45, .08)], 5: [(.56, .12), (.42, .04), (.42, .04)],
+             10: [(.49, .09), (.42, .06), (.43, .05)]},
+    "unseen": {0: [(.83, .15), (1.21, .12), (1.42, .04)], 5: [(.56, .08), (.51, .10), (.54, .05)],
+               10: [(.62, .18), (.48, .10), (.54, .10)]},
+}
+
+
+def _paper(table: dict, cols: list, lin: dict, lin_cols: list) -> dict:
+    out = {}
+    for group, by_k in table.items():
+        for k, cells in by_k.items():
+            for col, cell in zip(cols, cells):
+                out[(group, col, k)] = cell
+    for group, by_k in lin.items():
+        for k, cells in by_k.items():
+            for col, cell in zip(lin_cols, cells):
+                out[(group, col, k)] = cell
+    return out
+
+
+PAPER = {"success_rate": _paper(_SUCCESS_MAIN, _COLS, _SUCCESS_LIN, _LIN),
+         "emd": _paper(_EMD_MAIN, _COLS, _EMD_LIN, _LIN)}
+GROUPS = {"train": ("train", "Training objects"), "test": ("seen", "Seen categories"),
+          "unseen": ("unseen", "Unseen categories")}
+METRICS = {"success_rate": "Success rate (higher is better)", "emd": "EMD to the dataset's grasps (lower is better)"}
+
+
+def is_grasp_eval(folder: Path) -> bool:
+    try:
+        return json.loads((folder / "summary.json").read_text()).get("task") == "grasp"
+    except (OSError, json.JSONDecodeError):
+        return False
+
+
+def load(folders: list[Path]) -> pl.DataFrame:
+    from stages.evaluate import source_kind  # noqa: PLC0415
+
+    frames = []
+    for folder in folders:
+        try:
+            df = pl.read_parquet(folder / "episodes.parquet")
+        except Exception as exc:  # polars raises its own types
+            raise StageError(f"{folder}: cannot read the evaluation ({exc})") from None
+        need = {"method", "source", "interpolant", "steps", "seed", "object", "split", "success_rate", "emd"}
+        if need - set(df.columns):
+            raise StageError(f"{folder / 'episodes.parquet'}: missing columns {sorted(need - set(df.columns))}")
+        kinds = {r: source_kind(r).replace("grasp-heuristic", "heuristic") for r in df["source"].unique().to_list()}
+        frames.append(df.with_columns(pl.col("source").replace_strict(kinds, return_dtype=pl.Utf8).alias("source_kind"),
+                                      pl.lit(str(folder)).alias("eval")))
+    return pl.concat(frames, how="diagonal_relaxed")
+
+
+def cells(df: pl.DataFrame) -> pl.DataFrame:
+    """(split, method, source_kind, interpolant, steps) -> mean, std over seeds of both metrics."""
+    keys = ["split", "method", "source_kind", "interpolant", "steps"]
+    per_seed = df.group_by(keys + ["seed"]).agg(pl.col("success_rate").mean(), pl.col("emd").mean(),
+                                                pl.col("object").n_unique().alias("objects"))
+    return per_seed.group_by(keys).agg(
+        pl.col("success_rate").mean().alias("success_rate_mean"), pl.col("success_rate").std(ddof=0).alias("success_rate_std"),
+        pl.col("emd").mean().alias("emd_mean"), pl.col("emd").std(ddof=0).alias("emd_std"),
+        pl.col("seed").n_unique().alias("seeds"), pl.col("objects").max().alias("objects"))
+
+
+_METHOD = {"bridger": 0, "residual": 1, "ddim": 2, "source": 3}
+_SOURCE = {"cvae": 0, "heuristic": 1, "gaussian": 2}
+_LABEL = {"bridger": "BRIDGeR", "residual": "Residual", "ddim": "DDIM", "source": "Source",
+          "cvae": "CVAE", "heuristic": "Heuristic", "gaussian": "Gaussian"}
+
+
+def _label(col) -> str:
+    m, s, i = col
+    parts = [_LABEL.get(m, m)] + ([] if m == "ddim" else [_LABEL.get(s, s)])
+    return " / ".join(parts + ([i[0].upper() + i[1:]] if i else []))
+
+
+def grid(c: pl.DataFrame) -> tuple[list, list, dict]:
+    """Columns, Ks, {(split, column, K): row}; bare sources fill K = 0 of their columns."""
+    rows = list(c.iter_rows(named=True))
+    refined = [r for r in rows if r["method"] != "source"]
+    cols = {(r["method"], r["source_kind"], r["interpolant"]) for r in refined}
+    out = {(r["split"], (r["method"], r["source_kind"], r["interpolant"]), r["steps"]): r for r in refined}
+    for r in rows:
+        if r["method"] == "source":
+            homes = [col for col in cols if col[1] == r["source_kind"]] or [("source", r["source_kind"], "")]
+            cols.update(homes)
+            for col in homes:
+                out[(r["split"], col, 0)] = r
+    ddim = [col for col in cols if col[0] == "ddim"]
+    for (split, col, k), r in list(out.items()):  # DDIM's K = 0 is the Gaussian alone
+        if k == 0 and col[1] == "gaussian":
+            for d in ddim:
+                out.setdefault((split, d, 0), r)
+    cols = sorted(cols, key=lambda x: (_METHOD.get(x[0], 9), x[2] == "linear", _SOURCE.get(x[1], 5), x[1], x[2]))
+    return cols, sorted({k for _, _, k in out}), out
+
+
+def _fmt(m, s) -> str:
+    return "-" if m is None or (isinstance(m, float) and np.isnan(m)) else f"{m:.2f} ± {0 if s is None or np.isnan(s) else s:.2f}"
+
+
+def table(c: pl.DataFrame, metric: str, columns_filter=None, paper: bool = True) -> list[str]:
+    cols, ks, g = grid(c)
+    if columns_filter is not None:
+        cols = [col for col in cols if columns_filter(col)]
+    if not cols:
+        return []
+    lines = ["| | K | " + " | ".join(_label(col) for col in cols) + " |", "|---|---|" + "---|" * len(cols)]
+    splits = [s for s in ("train", "test", "unseen") if any(k[0] == s for k in g)]
+    for split in splits:
+        group, name = GROUPS[split]
+        for k in ks:
+            row = [name, f"k={k}"]
+            for col in cols:
+                r = g.get((split, col, k))
+                text = _fmt(r[f"{metric}_mean"], r[f"{metric}_std"]) if r else "-"
+                ref = PAPER[metric].get((group, col, k)) if paper and split != "train" else None
+                if ref is not None:
+                    text += f" (paper {ref[0]:.2f} ± {ref[1]:.2f})"
+                row.append(text)
+            lines.append("| " + " | ".join(row) + " |")
+    return lines
+
+
+def markdown(c: pl.DataFrame) -> str:
+    objects = int(c["objects"].max()) if c.height else 0
+    out = ["# Grasp generation: success rate and EMD against diffusion steps K", "",
+           "Cells: mean ± std over seeds of the per-seed mean over objects. K = 0 is the source alone (DDIM's: the "
+           "Gaussian). Seen categories = the test split (new objects of the training categories); unseen = objects "
+           "of categories never trained on. In parentheses: the paper's number for the same column and K "
+           "(Tables VI / VII and the interpolant tables; ACRONYM in Isaac Gym, so a trend to compare, not a target).",
+           f"At most {objects} objects per split.", ""]
+    for metric, title in METRICS.items():
+        out += [f"## {title} (layout of Table {'II / VI' if metric == 'success_rate' else 'VII'})", ""]
+        out += table(c, metric, lambda col: col[2] != "linear") + [""]
+    lin = [col for col in grid(c)[0] if col[2] == "linear"]
+    if lin:
+        for metric, title in METRICS.items():
+            out += [f"## BRIDGeR Power3 vs Linear: {title}", ""]
+            out += table(c, metric, lambda col: col[0] == "bridger" and col[2] in ("power3", "linear")) + [""]
+    return "\n".join(out) + "\n"
+
+
+def plot(c: pl.DataFrame, path: Path) -> Path:
+    import matplotlib  # noqa: PLC0415
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    cols, ks, g = grid(c)
+    splits = [s for s in ("train", "test", "unseen") if any(k[0] == s for k in g)]
+    fig, axes = plt.subplots(2, len(splits), figsize=(5 * len(splits), 7), squeeze=False)
+    for j, split in enumerate(splits):
+        for i, metric in enumerate(METRICS):
+            ax = axes[i, j]
+            for n, col in enumerate(cols):
+                pts = sorted((k, r) for (s, cc, k), r in g.items() if s == split and cc == col)
+                if not pts:
+                    continue
+                x = [k for k, _ in pts]
+                y = [r[f"{metric}_mean"] for _, r in pts]
+                e = [0.0 if r[f"{metric}_std"] is None else r[f"{metric}_std"] for _, r in pts]
+                ax.errorbar(x, y, yerr=e, marker="o", ms=4, capsize=3, color=f"C{n % 10}",
+                            ls="--" if col[2] == "linear" else "-", label=_label(col))
+            ax.set_xscale("symlog", linthresh=1)
+            ax.set_xticks(ks)
+            ax.set_xticklabels([str(k) for k in ks])
+            ax.set_xlabel("diffusion steps K")
+            ax.set_ylabel("success rate" if metric == "success_rate" else "EMD")
+            ax.set_title(GROUPS[split][1])
+            ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def run(cfg, folders: list[Path]) -> Path:
+    """The grasp report of evaluation `folders` into cfg.out (default $BRIDGER_RUNS/report)."""
+    t0 = time.perf_counter()
+    df = load(folders)
+    c = cells(df)
+    out = Path(cfg.out) if cfg.out else runs_dir() / "report"
+    with atomic_dir(out, overwrite=cfg.overwrite) as tmp:
+        (tmp / "table.md").write_text(markdown(c))
+        plot(c, tmp / "grasp_vs_steps.png")
+        write_json(tmp / "cells.json", c.sort(["split", "method", "source_kind", "interpolant", "steps"]).to_dicts())
+        inputs = {f"eval{i}": f / "episodes.parquet" for i, f in enumerate(folders)}
+        write_json(tmp / "manifest.json", make_manifest("report", {**asdict(cfg), "task": "grasp"}, inputs=inputs,
+                                                        wall_s=time.perf_counter() - t0, figures={"cells": c.height}))
+    return out
