@@ -21,7 +21,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
-COMMAND_MODULES = ["cli.toy", "cli.data", "cli.sources", "cli.train", "cli.evaluate", "cli.demo"]
+COMMAND_MODULES = ["cli.toy", "cli.data", "cli.sources", "cli.train", "cli.evaluate", "cli.demo", "cli.grasp_study"]
 
 
 def load_commands() -> typer.Typer:

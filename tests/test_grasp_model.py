@@ -113,9 +113,22 @@ def _fake_data_module():
     def tester_for(folder, obj, config=None):
         return GraspTester.box(obj.spec["half_size"], mass=obj.mass, config=config)
 
+    def make_procedural_dataset(out, num_objects=3, grasps_per_object=8, num_points=P, seed=0):
+        return make_tiny_grasp_dataset(Path(out), grasps=grasps_per_object, seed=seed)
+
     mod = types.ModuleType("pipeline.grasp.dataset")
     mod.load_grasp_dataset, mod.tester_for = load_grasp_dataset, tester_for
+    mod.make_procedural_dataset = make_procedural_dataset
     return mod
+
+
+def _real_data_module():
+    try:
+        import pipeline.grasp.dataset as real
+    except ImportError:
+        return None
+    ok = all(hasattr(real, f) for f in ("load_grasp_dataset", "tester_for", "make_procedural_dataset"))
+    return real if ok else None
 
 
 @pytest.fixture()
@@ -307,3 +320,29 @@ def test_bad_grasp_input_exits_2(grasp_data, workdirs):
     assert r.exit_code == 2 and "--grasps" in r.output
     r = invoke("evaluate", "heuristic", "--task", "grasp", "--device", "cpu")
     assert r.exit_code == 2 and "--dataset" in r.output
+
+
+# --- the study end to end ------------------------------------------------------------------------------
+def test_tiny_grasp_study_end_to_end_from_the_cli(workdirs, monkeypatch):
+    if _real_data_module() is None:  # until the data side's module lands: the box dataset above
+        fake = _fake_data_module()
+        monkeypatch.setitem(sys.modules, "pipeline.grasp.dataset", fake)
+        import pipeline.grasp as pkg
+        monkeypatch.setattr(pkg, "dataset", fake, raising=False)
+    out = workdirs[1] / "study"
+    r = invoke("grasp-study", "--budget", "tiny", "--out", out, "--device", "cpu")
+    assert r.exit_code == 0, r.output
+    text = (out / "report" / "table.md").read_text()
+    rows = [line for line in text.splitlines() if line.startswith("| ") and "k=" in line]
+    assert rows and all(" - " not in f" {cell} " for line in rows for cell in line.split("|")[3:-1]), text
+    header = next(line for line in text.splitlines() if line.startswith("| | K |"))
+    for label in ("BRIDGeR / CVAE / Power3", "BRIDGeR / Heuristic / Power3", "BRIDGeR / Gaussian / Power3",
+                  "Residual / CVAE", "DDIM"):
+        assert label in header, header
+    assert {"k=0", "k=1", "k=2"} <= {c.strip() for line in rows for c in line.split("|")[2:3]}
+    assert (out / "report" / "grasp_vs_steps.png").is_file()
+    study = json.loads((out / "study.json").read_text())
+    assert not any(study["skipped"].values())
+    r = invoke("grasp-study", "--budget", "tiny", "--out", out, "--device", "cpu")
+    assert r.exit_code == 0 and "nothing was redone" in r.output, r.output
+    assert all(json.loads((out / "study.json").read_text())["skipped"].values())

@@ -1,0 +1,37 @@
+"""`bridger grasp-study`: the reduced 6-DoF grasp study end to end (stages/grasp_study.py)."""
+from __future__ import annotations
+
+from typing import Optional
+
+import typer
+from rich.console import Console
+
+from cli.app import app
+
+console = Console(soft_wrap=True)
+
+
+@app.command("grasp-study")
+def grasp_study(
+    budget: str = typer.Option("default", help="tiny (seconds, for tests) | default (the measured run)"),
+    out: Optional[str] = typer.Option(None, "--out", help="output folder [default: $BRIDGER_RUNS/grasp-study[-BUDGET]]"),
+    gamma_scale: float = typer.Option(0.3, help="d in γ(t) = d·sqrt(2t(1−t)) (the paper's grasp setting: 0.3)"),
+    eps_scale: float = typer.Option(1.0, help="c in ε(t) = c·(1−t)"),
+    sampler: str = typer.Option("ode", help="BRIDGeR's sampler: ode | sde | heun"),
+    device: str = typer.Option("auto", help="auto | cpu | cuda | cuda:N"),
+    threads: int = typer.Option(1, help="torch CPU threads for fitting and training"),
+    seed: int = typer.Option(0, help="seed of the dataset, the CVAE and every model"),
+    overwrite: bool = typer.Option(False, help="redo every stage even where its manifest is current"),
+) -> None:
+    """Procedural grasp dataset -> CVAE -> BRIDGeR (CVAE, heuristic, Gaussian; Power3 and Linear),
+    DDIM and residual -> evaluation at each K -> report (Tables II / VI / VII layout)."""
+    from stages import grasp_study as stage  # noqa: PLC0415
+
+    cfg = stage.GraspStudyConfig(budget=budget, out=out, gamma_scale=gamma_scale, eps_scale=eps_scale,
+                                 sampler=sampler, device=device, threads=threads, seed=seed, overwrite=overwrite)
+    result = stage.run(cfg, log=lambda line: console.print(line))
+    done = [k for k, v in result.skipped.items() if v]
+    if done and len(done) == len(result.skipped):
+        console.print("every stage was current; nothing was redone (pass --overwrite to redo)")
+    console.print(f"wrote {result.report} ({result.wall_s:.0f} s)")
+    console.print(result.report.read_text())

@@ -1,0 +1,215 @@
+"""`bridger grasp-study`: the reduced 6-DoF grasp study of the paper's §V end to end.
+
+    run(GraspStudyConfig(budget="tiny", out="runs/grasp-study-tiny"))
+
+1. data: procedural objects with MuJoCo-labelled antipodal grasps
+   (pipeline.grasp.dataset.make_procedural_dataset) -> OUT/datasets/grasp-procedural;
+2. fit-source: the PointNet-conditioned CVAE (about a tenth of the diffusion model's size);
+3. train: BRIDGeR Power3 from the CVAE, the heuristic and the Gaussian, BRIDGeR Linear from
+   the CVAE, DDIM and the residual policy on the CVAE, all with the same PointNet + MLP net;
+4. evaluate: every model at K in the budget's steps and the bare sources (K = 0) on the
+   test (seen categories) and unseen-category objects, N grasps per object and seed;
+5. report: OUT/report/table.md and grasp_vs_steps.png (Tables II / VI / VII layout).
+
+Everything lives under OUT (OUT/datasets, OUT/runs: $BRIDGER_DATASETS and $BRIDGER_RUNS are
+pointed there while the study runs). Each stage is skipped when its manifest is current
+(the dataset: when OUT/state/dataset.json records the same generation config), so a second
+run with the same budget does nothing; overwrite=True redoes everything.
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import time
+import uuid
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from stages.common import StageError, runs_dir, write_json
+
+Log = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class GraspBudget:
+    objects: int
+    grasps_per_object: int
+    points: int
+    cvae_steps: int
+    cvae_hidden: int
+    train_steps: int
+    batch_size: int
+    hidden: int
+    depth: int
+    lr: float
+    warmup_steps: int
+    eval_grasps: int
+    seeds: tuple[int, ...]
+    steps: tuple[int, ...] = (1, 2, 5, 10)
+
+
+BUDGETS = {
+    "tiny": GraspBudget(objects=6, grasps_per_object=8, points=64, cvae_steps=20, cvae_hidden=32, train_steps=20,
+                        batch_size=16, hidden=32, depth=1, lr=1e-3, warmup_steps=5, eval_grasps=4, seeds=(0,),
+                        steps=(1, 2)),
+    "default": GraspBudget(objects=24, grasps_per_object=64, points=256, cvae_steps=1500, cvae_hidden=128,
+                           train_steps=2000, batch_size=128, hidden=256, depth=3, lr=1e-3, warmup_steps=100,
+                           eval_grasps=32, seeds=(0, 1, 2)),
+}
+
+
+@dataclass(frozen=True)
+class Model:
+    name: str
+    method: str
+    source: str | None          # None (ddim), "cvae", "heuristic", "gaussian"
+    interpolant: str = "power"
+
+
+MODELS = (Model("bridger-cvae", "bridger", "cvae"), Model("bridger-heuristic", "bridger", "heuristic"),
+          Model("bridger-gaussian", "bridger", "gaussian"),
+          Model("bridger-linear-cvae", "bridger", "cvae", "linear"),
+          Model("ddim", "ddim", None), Model("residual-cvae", "residual", "cvae"))
+BARE = ("cvae", "heuristic", "gaussian")
+DATASET, CVAE = "grasp-procedural", "cvae-grasp"
+
+
+@dataclass
+class GraspStudyConfig:
+    budget: str = "default"
+    out: str | None = None            # default $BRIDGER_RUNS/grasp-study[-BUDGET]
+    gamma_scale: float = 0.3          # the paper's grasp setting (Table: d = 0.3, c = 1)
+    eps_scale: float = 1.0
+    sampler: str = "ode"
+    device: str = "auto"
+    threads: int = 1
+    seed: int = 0
+    overwrite: bool = False
+
+
+@dataclass
+class GraspStudyResult:
+    folder: Path
+    report: Path
+    skipped: dict = field(default_factory=dict)
+    wall_s: float = 0.0
+
+
+@contextlib.contextmanager
+def _dirs(out: Path):
+    """Point $BRIDGER_DATASETS / $BRIDGER_RUNS at OUT/datasets and OUT/runs for the study."""
+    old = {k: os.environ.get(k) for k in ("BRIDGER_DATASETS", "BRIDGER_RUNS")}
+    (out / "datasets").mkdir(parents=True, exist_ok=True)
+    (out / "runs").mkdir(parents=True, exist_ok=True)
+    os.environ["BRIDGER_DATASETS"], os.environ["BRIDGER_RUNS"] = str(out / "datasets"), str(out / "runs")
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def make_data(out: Path, b: GraspBudget, seed: int, overwrite: bool, log: Log) -> bool:
+    """The procedural dataset; True when it was already current."""
+    final = out / "datasets" / DATASET
+    record = out / "state" / "dataset.json"
+    config = {"objects": b.objects, "grasps_per_object": b.grasps_per_object, "points": b.points, "seed": seed}
+    try:
+        from pipeline.grasp.dataset import make_procedural_dataset  # noqa: PLC0415
+    except ImportError as exc:
+        raise StageError(f"grasp-study needs pipeline/grasp/dataset.py's make_procedural_dataset ({exc})") from None
+    if (not overwrite and (final / "meta.json").is_file() and record.is_file()
+            and json.loads(record.read_text()) == config):
+        return True
+    log(f"data: {b.objects} procedural objects, {b.grasps_per_object} good grasps each, {b.points} points")
+    tmp = final.parent / f".{DATASET}.tmp-{uuid.uuid4().hex[:8]}"
+    tmp.mkdir(parents=True)
+    try:
+        made = make_procedural_dataset(tmp / DATASET, num_objects=b.objects, grasps_per_object=b.grasps_per_object,
+                                       num_points=b.points, seed=seed)
+        made = Path(made) if made is not None else tmp / DATASET
+        if final.exists():
+            shutil.rmtree(final)
+        os.replace(made, final)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    record.parent.mkdir(parents=True, exist_ok=True)
+    write_json(record, config)
+    return False
+
+
+def _train_cfg(m: Model, b: GraspBudget, cfg: GraspStudyConfig):
+    from stages import train as train_stage  # noqa: PLC0415
+    from stages.grasp import grasp_train_config  # noqa: PLC0415
+
+    source = None if m.source is None else (f"cvae:{CVAE}" if m.source == "cvae" else m.source)
+    return grasp_train_config(train_stage.TrainRunConfig(
+        dataset=DATASET, method=m.method, source=source, interpolant=m.interpolant, power=3,
+        gamma_scale=cfg.gamma_scale, eps_scale=cfg.eps_scale, sampler=cfg.sampler, hidden=b.hidden, depth=b.depth,
+        steps=b.train_steps, batch_size=b.batch_size, lr=b.lr, warmup_steps=b.warmup_steps, seed=cfg.seed,
+        log_every=max(1, min(10, b.train_steps // 10)), checkpoint_every=max(b.train_steps, 1),
+        device=cfg.device, threads=cfg.threads, out=m.name))
+
+
+def run(cfg: GraspStudyConfig, log: Log | None = None) -> GraspStudyResult:
+    log = log or (lambda line: None)
+    t0 = time.perf_counter()
+    if cfg.budget not in BUDGETS:
+        raise StageError(f"--budget {cfg.budget!r}: expected one of {', '.join(BUDGETS)}")
+    b = BUDGETS[cfg.budget]
+    out = Path(cfg.out) if cfg.out else runs_dir() / ("grasp-study" + ("" if cfg.budget == "default" else f"-{cfg.budget}"))
+    out = out.resolve()
+    skipped = {}
+    import torch  # noqa: PLC0415
+
+    previous_threads = torch.get_num_threads()
+    with _dirs(out):
+        try:
+            skipped["data"] = make_data(out, b, cfg.seed, cfg.overwrite, log)
+            from stages import fit_source  # noqa: PLC0415
+            res = fit_source.run(fit_source.FitSourceConfig(
+                dataset=DATASET, kind="cvae", out=CVAE, steps=b.cvae_steps, batch_size=b.batch_size,
+                hidden=b.cvae_hidden, depth=2, latent_dim=8, seed=cfg.seed, device=cfg.device,
+                overwrite=cfg.overwrite))
+            skipped["fit-source"] = res.skipped
+            log(f"fit-source: {'current' if res.skipped else 'fitted'} {res.folder.name} "
+                f"({res.figures.get('params', '?')} parameters)")
+            from stages import train as train_stage  # noqa: PLC0415
+            from stages.demo import train_is_current  # noqa: PLC0415
+            for m in MODELS:
+                tcfg = _train_cfg(m, b, cfg)
+                current = not cfg.overwrite and train_is_current(tcfg)
+                if not current:
+                    t = time.perf_counter()
+                    train_stage.train_and_save(__import__("dataclasses").replace(tcfg, overwrite=True))
+                    log(f"train: {m.name} in {time.perf_counter() - t:.0f} s")
+                skipped[f"train {m.name}"] = current
+            from stages import evaluate as ev  # noqa: PLC0415
+            folders = []
+            common = dict(steps=b.steps, seeds=b.seeds, grasps=b.eval_grasps, splits=("test", "unseen"),
+                          device=cfg.device, overwrite=cfg.overwrite, dataset=DATASET)
+            for m in MODELS:
+                t = time.perf_counter()
+                folders.append(ev.run(ev.EvalConfig(target=m.name, **common)))
+                log(f"evaluate: {m.name} ({time.perf_counter() - t:.0f} s)")
+            for src in BARE:
+                ref = f"cvae:{CVAE}" if src == "cvae" else src
+                folders.append(ev.run(ev.EvalConfig(target=ref, task="grasp", out=f"eval-grasp-{src}",
+                                                    **{**common, "steps": (0,)})))
+            from stages import report  # noqa: PLC0415
+            rep = report.run(report.ReportConfig(inputs=tuple(str(f) for f in folders), out=str(out / "report")))
+        finally:
+            torch.set_num_threads(previous_threads)
+    wall = time.perf_counter() - t0
+    table = (rep / "table.md").read_text()
+    (out / "report.md").write_text(f"# Grasp study ({cfg.budget} budget)\n\nWall time {wall:.0f} s; "
+                                   f"budget {json.dumps(asdict(b))}.\n\n" + table.split("\n", 1)[1])
+    write_json(out / "study.json", {"config": asdict(cfg), "budget": asdict(b), "wall_s": wall, "skipped": skipped,
+                                    "evaluations": [str(f) for f in folders]})
+    return GraspStudyResult(out, rep / "table.md", skipped, wall)
