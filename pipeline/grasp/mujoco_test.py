@@ -165,18 +165,56 @@ class GraspTester:
                 f'friction="{cfg.friction} {cfg.torsional} 0.0001"/>')
         return cls(geom, "", cfg, mass)
 
+    @staticmethod
+    def _contact_attrs(cfg: GraspTestConfig) -> str:
+        return (f'contype="0" conaffinity="1" condim="4" solref="{cfg.contact_timeconst} 1" '
+                f'friction="{cfg.friction} {cfg.torsional} 0.0001"')
+
     @classmethod
-    def mesh(cls, mesh: Mesh, mass: float, config: GraspTestConfig | None = None):
-        """An object given as a mesh (metres, object frame), collided as its convex hull."""
+    def primitives(cls, parts: list, mass: float, config: GraspTestConfig | None = None):
+        """An object made of primitive parts (see :mod:`pipeline.grasp.procedural`: dicts with
+        ``type`` box/cylinder/sphere, MuJoCo ``size``, ``pos``, ``quat``), collided exactly as
+        MuJoCo primitives (no hull, no decomposition); the mass is split by part volume."""
+        from pipeline.grasp.procedural import mujoco_geoms, validate_parts
+
         cfg = config or GraspTestConfig()
-        v = mesh.vertices
-        c = v.mean(0)
-        # centre the vertices; the geom is placed at c so the hull stays in the object frame
-        asset = f'<mesh name="obj" vertex="{_fmt(v - c)}" inertia="convex"/>'
-        geom = (f'<geom name="obj" type="mesh" mesh="obj" pos="{_fmt(c)}" mass="{mass}" '
-                f'contype="0" conaffinity="1" condim="4" solref="{cfg.contact_timeconst} 1" '
-                f'friction="{cfg.friction} {cfg.torsional} 0.0001"/>')
-        return cls(geom, asset, cfg, mass)
+        validate_parts(parts)
+        return cls(mujoco_geoms(parts, mass, cls._contact_attrs(cfg)), "", cfg, mass)
+
+    @classmethod
+    def mesh(cls, mesh: Mesh, mass: float, config: GraspTestConfig | None = None,
+             decompose: bool = True, pieces: list | None = None, cache_dir=None,
+             threshold: float | None = None, seed: int = 0):
+        """An object given as a mesh (metres, object frame).
+
+        By default (``decompose=True``) the mesh is split into convex pieces with CoACD
+        (:func:`pipeline.grasp.decompose.convex_decomposition`, cached on disk under
+        ``cache_dir``; ``threshold`` and ``seed`` are CoACD's) and collided as one mesh geom
+        per piece, all in the object body, so a mug's opening and handle stay open. Pass
+        ``pieces`` (a list of Mesh) to use a decomposition you already have, or
+        ``decompose=False`` to collide the single convex hull of the whole mesh (MuJoCo's
+        treatment of any mesh geom), which makes non-convex objects solid.
+        """
+        cfg = config or GraspTestConfig()
+        if pieces is None:
+            if decompose:
+                from pipeline.grasp.decompose import DEFAULT_THRESHOLD, convex_decomposition
+
+                pieces = convex_decomposition(mesh, threshold=threshold or DEFAULT_THRESHOLD,
+                                              seed=seed, cache_dir=cache_dir)
+            else:
+                pieces = [mesh]
+        attrs = cls._contact_attrs(cfg)
+        vols = np.array([max(_hull_volume(p.vertices), 1e-12) for p in pieces])
+        assets, geoms = [], []
+        for i, (piece, vol) in enumerate(zip(pieces, vols)):
+            v = piece.vertices
+            c = v.mean(0)
+            # centre the vertices; the geom is placed at c so the hull stays in the object frame
+            assets.append(f'<mesh name="obj{i}" vertex="{_fmt(v - c)}" inertia="convex"/>')
+            geoms.append(f'<geom name="obj{i}" type="mesh" mesh="obj{i}" pos="{_fmt(c)}" '
+                         f'mass="{mass * vol / vols.sum():.9g}" {attrs}/>')
+        return cls("\n      ".join(geoms), "".join(assets), cfg, mass)
 
     # -- one test -------------------------------------------------------------------------
     def _contacts(self):
@@ -241,6 +279,16 @@ class GraspTester:
         poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
         out = np.array([self.test_one(T) for T in poses], dtype=bool).reshape(-1, 2)
         return GraspResult(success=out[:, 0], collided=out[:, 1])
+
+
+def _hull_volume(vertices: np.ndarray) -> float:
+    """Volume of the convex hull of (V,3) points (0 for a degenerate set)."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    try:
+        return float(ConvexHull(np.asarray(vertices, dtype=np.float64)).volume)
+    except (QhullError, ValueError):
+        return 0.0
 
 
 def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
