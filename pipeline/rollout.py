@@ -79,7 +79,8 @@ def roughness(actions: np.ndarray) -> float:
 
 # --- key positions ------------------------------------------------------------------------
 
-# (label, "site" | "body", MuJoCo name) per env, from gymnasium_robotics/envs/adroit_hand/*.py
+# (label, "site" | "body", MuJoCo name) per env, from gymnasium_robotics/envs/adroit_hand/*.py;
+# the first label is the effector, whose path the recording draws
 KEY_POSITIONS: dict[str, tuple[tuple[str, str, str], ...]] = {
     "AdroitHandDoor": (("palm", "site", "S_grasp"), ("handle", "site", "S_handle"),
                        ("target", "site", "S_handle_target")),
@@ -89,6 +90,10 @@ KEY_POSITIONS: dict[str, tuple[tuple[str, str, str], ...]] = {
                       ("target", "body", "target")),
     "AdroitHandRelocate": (("palm", "site", "S_grasp"), ("object", "body", "Object"),
                            ("target", "site", "target")),
+    # gymnasium_robotics/envs/franka_kitchen/assets: the gripper and the paper's four sub-tasks
+    "FrankaKitchen": (("gripper", "site", "end_effector"), ("microwave", "site", "microhandle_site"),
+                      ("kettle", "site", "kettle_site"), ("light_switch", "site", "light_site"),
+                      ("slide_cabinet", "site", "slide_site")),
 }
 
 

@@ -9,8 +9,9 @@ Entity layout, one subtree per logged episode (`{prefix}/ep{e}`, e.g. /eval/K5/s
     chunk/executed       rr.LineStrips2D of the executed slice, at the chunk's env_step
     action               rr.Scalars (A,) executed action per env step (one series per dim)
     reward, success      rr.Scalars per env step
-    scene/{palm,handle,object,target}   rr.Points3D, world frame, per env step
-    scene/palm_path      rr.LineStrips3D of the palm's path so far
+    scene/{palm,handle,object,target}   rr.Points3D, world frame, per env step (Adroit;
+                         Kitchen: gripper, microwave, kettle, light_switch, slide_cabinet)
+    scene/palm_path      rr.LineStrips3D of the palm's (or gripper's) path so far
     camera               rr.Image every `camera_every` env steps (offscreen MuJoCo render)
     result               rr.TextDocument at the episode's end
 
@@ -33,8 +34,8 @@ from pipeline.rollout import EpisodeResult, RolloutHook  # noqa: E402
 
 ENV_TIMELINE = "env_step"
 DIFFUSION_TIMELINE = "diffusion_step"
-_POINT_COLOURS = {"palm": (230, 120, 30), "handle": (40, 160, 60), "object": (40, 160, 60),
-                  "target": (200, 40, 40)}
+_POINT_COLOURS = {"palm": (230, 120, 30), "gripper": (230, 120, 30), "handle": (40, 160, 60),
+                  "object": (40, 160, 60), "target": (200, 40, 40)}
 
 
 def new_rrd(application_id: str, path: str | Path) -> rr.RecordingStream:
@@ -137,8 +138,9 @@ class RerunRolloutHook(RolloutHook):
         for label, p in positions.items():
             self.rec.log(f"{path}/scene/{label}", rr.Points3D(p[None], radii=0.012, labels=[label],
                                                               colors=[_POINT_COLOURS.get(label, (90, 90, 90))]))
-        if "palm" in positions:
-            self.palm_path[key].append(positions["palm"])
+        effector = next(iter(positions))          # palm (Adroit) or gripper (Kitchen)
+        if effector in ("palm", "gripper"):
+            self.palm_path[key].append(positions[effector])
             if len(self.palm_path[key]) > 1:
                 self.rec.log(f"{path}/scene/palm_path", rr.LineStrips3D([np.asarray(self.palm_path[key])],
                                                                          radii=0.003))

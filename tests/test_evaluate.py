@@ -327,3 +327,15 @@ def test_sde_noise_per_row_does_not_depend_on_the_batch():
     assert not torch.equal(batch[0], batch[1])
     with pytest.raises(ValueError, match="2 per-row generators for a batch of 3"):
         randn_like_rows(a, gens[:2])
+
+
+def test_kitchen_recording_has_the_subtask_key_points(workdirs):
+    result = invoke("evaluate", "gaussian", "--task", "kitchen", "--episodes", 1, "--seeds", "0", "--envs", 1,
+                    "--rerun", "--out", "kit")
+    assert result.exit_code == 0, result.output
+    rrd = workdirs[1] / "kit" / "rollouts.rrd"
+    ents = _entities(rrd)
+    base = "/eval/K0/seed0/ep0/scene"
+    assert {f"{base}/{e}" for e in ("gripper", "palm_path", "microwave", "kettle", "light_switch",
+                                    "slide_cabinet")} <= ents
+    assert _rrd_index_values(rrd, f"{base}/gripper", "env_step") == set(range(280))   # one per env step

@@ -325,5 +325,13 @@ def test_kitchen_task_makes_steps_and_counts_subtasks():
         mujoco.mj_forward(base.model, base.data)
         _, _, _, _, info = env.step(np.zeros(9, dtype=np.float32))
         assert task.subtasks(info) == 1 and info["episode_task_completions"] == ["microwave"]
+        # the key points a --rerun recording draws: the gripper and each sub-task's object
+        from pipeline.rollout import KeyPositions
+
+        pos = KeyPositions(env)()
+        assert list(pos) == ["gripper", "microwave", "kettle", "light_switch", "slide_cabinet"]
+        site = mujoco.mj_name2id(base.model, mujoco.mjtObj.mjOBJ_SITE, "end_effector")
+        np.testing.assert_allclose(pos["gripper"], base.data.site_xpos[site], atol=1e-6)
+        assert len({tuple(np.round(p, 3)) for p in pos.values()}) == 5     # five distinct places
     finally:
         env.close()
