@@ -21,7 +21,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
-COMMAND_MODULES = ["cli.toy", "cli.data", "cli.sources", "cli.train", "cli.evaluate", "cli.demo", "cli.grasp_study"]
+COMMAND_MODULES = ["cli.toy", "cli.data", "cli.sources", "cli.train", "cli.evaluate", "cli.demo", "cli.grasp_study", "cli.grasp"]
 
 
 def load_commands() -> typer.Typer:

@@ -237,7 +237,7 @@ def test_mujoco_mesh_hull_in_object_frame(acronym):
     from pipeline.grasp.mujoco_test import GraspTester
 
     g, mesh = acronym["mug"]
-    tester = GraspTester.mesh(mesh, g.mass)
+    tester = GraspTester.mesh(mesh, g.mass, decompose=False)
     m, d = tester.model, tester.data
     mujoco.mj_forward(m, d)
     gid = next(iter(tester._object_geoms))

@@ -1,0 +1,111 @@
+"""Stage `grasp-data`: grasp datasets (one episode per object, one step per good grasp).
+
+`procedural`: seeded procedural objects (pipeline.grasp.procedural) with antipodal grasps
+labelled by the MuJoCo test; `acronym`: ACRONYM grasp files and their meshes, with the
+files' labels. Output: $BRIDGER_DATASETS/NAME (or a path), the standard dataset layout plus
+objects/ (see pipeline/grasp/dataset.py and datasets/README.md), built in a temporary
+folder and renamed into place with a manifest; bad input raises StageError naming the file
+and leaves nothing behind.
+"""
+from __future__ import annotations
+
+import re
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from pipeline.data.steps import DataError
+from pipeline.grasp.acronym import AcronymError
+from pipeline.grasp.decompose import DecompositionError
+from pipeline.grasp.procedural import CATEGORIES, ProceduralError
+from stages.common import StageError, atomic_dir, datasets_dir, make_manifest, write_json
+
+KINDS = ("procedural", "acronym")
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+
+
+@dataclass
+class GraspDataConfig:
+    """What `bridger grasp-data KIND` was asked. ``out``: a dataset name (under
+    $BRIDGER_DATASETS) or a path (anything with a '/')."""
+
+    kind: str
+    out: str
+    objects: int = 64
+    grasps: int = 100
+    points: int = 256
+    seed: int = 0
+    unseen: list = field(default_factory=lambda: ["hammer", "dumbbell"])
+    test_fraction: float = 0.2
+    files: list = field(default_factory=list)
+    meshes: str | None = None
+    retest: bool = False
+    overwrite: bool = False
+
+
+def output_folder(out: str) -> Path:
+    if "/" in out or out in (".", ".."):
+        return Path(out)
+    if not _NAME.match(out):
+        raise StageError(f"--out {out!r}: use letters, digits, '.', '_' and '-' (or give a path)")
+    return datasets_dir() / out
+
+
+def _check(cfg: GraspDataConfig) -> None:
+    if cfg.kind not in KINDS:
+        raise StageError(f"kind {cfg.kind!r}: expected one of {KINDS}")
+    for opt, v in (("--objects", cfg.objects), ("--grasps", cfg.grasps), ("--points", cfg.points)):
+        if v < 1:
+            raise StageError(f"{opt} must be at least 1 (got {v})")
+    if not 0.0 <= cfg.test_fraction < 1.0:
+        raise StageError(f"--test-fraction must be in [0, 1) (got {cfg.test_fraction})")
+    if cfg.kind == "procedural":
+        bad = [c for c in cfg.unseen if c not in CATEGORIES]
+        if bad:
+            raise StageError(f"--unseen {','.join(bad)}: unknown categories (known: {', '.join(CATEGORIES)})")
+    else:
+        if not cfg.files:
+            raise StageError("grasp-data acronym: give at least one ACRONYM grasp file (.h5)")
+        for f in cfg.files:
+            if not Path(f).is_file():
+                raise StageError(f"{f}: no such file")
+        if not cfg.meshes or not Path(cfg.meshes).is_dir():
+            raise StageError(f"--meshes {cfg.meshes}: not a folder (the ACRONYM root holding meshes/)")
+
+
+def run(cfg: GraspDataConfig, progress: Callable[[str, int | None], Callable[[int], None]] | None = None
+        ) -> Path:
+    """Build the grasp dataset; return its folder."""
+    from pipeline.grasp import dataset as gd
+
+    _check(cfg)
+    final = output_folder(cfg.out)
+    if final.exists() and not cfg.overwrite:
+        raise StageError(f"{final}: already exists (pass --overwrite to replace it)")
+    t0 = time.perf_counter()
+    inputs = {}
+    try:
+        with atomic_dir(final, overwrite=cfg.overwrite) as tmp:
+            if cfg.kind == "procedural":
+                meta = gd.write_procedural_dataset(
+                    tmp, name=final.name, num_objects=cfg.objects, grasps_per_object=cfg.grasps,
+                    num_points=cfg.points, seed=cfg.seed, unseen_categories=tuple(cfg.unseen),
+                    test_fraction=cfg.test_fraction, progress=progress)
+            else:
+                meta = gd.write_acronym_dataset(
+                    tmp, cfg.files, cfg.meshes, name=final.name, grasps_per_object=cfg.grasps,
+                    num_points=cfg.points, seed=cfg.seed, test_fraction=cfg.test_fraction,
+                    retest=cfg.retest, progress=progress)
+                inputs = {f"grasps/{Path(f).name}": f for f in cfg.files}
+            objs = meta["grasp"]["objects"]
+            figures = {"num_objects": len(objs), "num_steps": meta["num_steps"],
+                       "splits": {s: sum(o["split"] == s for o in objs) for s in gd.SPLITS},
+                       "grasps_tested": sum(o["grasps_tested"] for o in objs),
+                       "grasps_good": sum(o["grasps_good"] for o in objs)}
+            write_json(tmp / "manifest.json", make_manifest(
+                "grasp-data", asdict(cfg), inputs=inputs, wall_s=time.perf_counter() - t0,
+                figures=figures))
+    except (DataError, AcronymError, ProceduralError, DecompositionError) as exc:
+        raise StageError(str(exc)) from exc
+    return final
