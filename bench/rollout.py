@@ -1,10 +1,12 @@
 """Rollout throughput: batched receding-horizon evaluation against the raw env and an
 unbatched loop; time per action chunk by method and K; peak memory of a 50-env evaluation.
 
-Setting: adroit-door (obs 39, action 28), window 2 / 16 / 8, a small temporal U-Net
-(down_dims 16-32-64, ~0.3M parameters, untrained), one torch thread (the evaluation's CPU
-default). Targets: batched K = 5 at >= half the raw env's step rate; peak memory of an
-evaluation over 50 parallel envs < 4 GB.
+Setting: adroit-door (obs 39, action 28), window 2 / 16 / 8, the network `make demo` trains
+(the residual MLP of stages/demo.DEFAULT_SCRIPTED: width 512, 3 blocks, ~2.4M parameters
+with BRIDGeR's two heads; untrained weights time the same), one torch thread (the
+evaluation's CPU default); a small temporal U-Net (down_dims 16-32-64) for comparison.
+Targets: batched K = 5 at >= half the raw env's step rate; peak memory of an evaluation over
+50 parallel envs < 4 GB.
 """
 from __future__ import annotations
 
@@ -31,6 +33,16 @@ TASK, OBS, ACT = "adroit-door", 39, 28
 WINDOW = Window(2, 16, 8)
 SMALL_UNET = dict(action_dim=ACT, horizon=WINDOW.pred_horizon, cond_dim=WINDOW.obs_horizon * OBS,
                   down_dims=(16, 32, 64), time_embed_dim=32)
+
+
+def _demo_net() -> tuple[str, dict]:
+    from stages.demo import DEFAULT_SCRIPTED as b  # noqa: PLC0415
+
+    return b.net, dict(action_dim=ACT, horizon=WINDOW.pred_horizon, cond_dim=WINDOW.obs_horizon * OBS,
+                       hidden=b.hidden, depth=b.depth)
+
+
+NETS = {"demo": _demo_net, "small_unet": lambda: ("unet", SMALL_UNET)}
 REPO = Path(__file__).resolve().parent.parent
 
 
@@ -38,10 +50,11 @@ def _normalizer() -> Normalizer:
     return Normalizer(MinMax(-2 * np.ones(OBS), 2 * np.ones(OBS)), MinMax(-np.ones(ACT), np.ones(ACT)))
 
 
-def _policy(method: str) -> Policy:
+def _policy(method: str, net: str = "demo") -> Policy:
     torch.manual_seed(0)
     cfg = PolicyConfig(method=method)
-    return Policy(cfg, build_net("unet", heads=cfg.heads, **SMALL_UNET).eval())
+    kind, kwargs = NETS[net]()
+    return Policy(cfg, build_net(kind, heads=cfg.heads, **kwargs).eval())
 
 
 def raw_env_rate(steps: int = 2000) -> float:
@@ -76,7 +89,7 @@ def rollout_rate(policy: Policy, steps: int, n_envs: int, episodes: int) -> dict
             "env_steps_per_s": n_steps / wall, "time_per_chunk_ms": float(np.mean([r.time_per_chunk_ms for r in res]))}
 
 
-def chunk_times(batch: int, ks=(1, 2, 5, 10), reps: int = 5) -> dict:
+def chunk_times(batch: int, ks=(1, 2, 5, 10), reps: int = 5, net: str = "demo") -> dict:
     """Median ms per action chunk (source sample + K steps) by method and K at `batch` envs."""
     norm = _normalizer()
     source = GaussianSource(SourceContext(TASK, OBS, ACT, WINDOW.obs_horizon, WINDOW.pred_horizon, norm))
@@ -84,7 +97,7 @@ def chunk_times(batch: int, ks=(1, 2, 5, 10), reps: int = 5) -> dict:
     keys = np.arange(batch)
     out = {}
     for method in ("bridger", "ddim", "residual"):
-        policy = _policy(method)
+        policy = _policy(method, net)
         x = torch.randn(batch, WINDOW.pred_horizon, ACT)
         cond = torch.as_tensor(obs).reshape(batch, -1)
         with torch.no_grad():
@@ -142,13 +155,16 @@ def run(out: Path) -> dict:
         raw_before = raw_env_rate()
         bridger = _policy("bridger")
         rates = {f"N{n}": rollout_rate(bridger, 5, n, e) for n, e in ((1, 2), (10, 10), (50, 50))}
+        small = {f"N{n}": rollout_rate(_policy("bridger", "small_unet"), 5, n, e) for n, e in ((1, 2), (50, 50))}
         raw_after = raw_env_rate()
         raw = max(raw_before, raw_after)  # the machine is shared: compare against the faster reading
-        for r in rates.values():
+        for r in (*rates.values(), *small.values()):
             r["fraction_of_raw_env"] = r["env_steps_per_s"] / raw
+        kind, kwargs = NETS["demo"]()
         figures = {
-            "machine": machine(), "net": {k: list(v) if isinstance(v, tuple) else v for k, v in SMALL_UNET.items()},
-            "params": count_params(bridger.net), "window": [WINDOW.obs_horizon, WINDOW.pred_horizon,
+            "machine": machine(), "net": {"kind": kind, **kwargs}, "params": count_params(bridger.net),
+            "small_unet": {"net": {k: list(v) if isinstance(v, tuple) else v for k, v in SMALL_UNET.items()},
+                           "params": count_params(_policy("bridger", "small_unet").net), "rollout_K5": small}, "window": [WINDOW.obs_horizon, WINDOW.pred_horizon,
                                                              WINDOW.action_horizon],
             "raw_env_steps_per_s": raw, "raw_env_steps_per_s_before_after": [raw_before, raw_after],
             "rollout_K5": rates,
@@ -156,6 +172,7 @@ def run(out: Path) -> dict:
             "target_batched_K5_at_least_half_raw": rates["N50"]["fraction_of_raw_env"] >= 0.5,
             "chunk_ms_batch10": chunk_times(10),
             "chunk_ms_batch50": chunk_times(50, ks=(5,)),
+            "chunk_ms_batch10_small_unet": chunk_times(10, ks=(5,), net="small_unet"),
             "eval_memory_50_envs": eval_memory(),
         }
         mem = figures["eval_memory_50_envs"]
