@@ -166,6 +166,25 @@ def test_pointnet_net_follows_the_common_interface():
         build_net("pointnet", action_dim=6, horizon=1, cond_dim=61)
 
 
+def test_pointnet_sampling_cache_matches_the_plain_forward():
+    torch.manual_seed(0)
+    net = build_net("pointnet", action_dim=6, horizon=1, cond_dim=3 * 20, hidden=16, depth=1,
+                    point_widths=(8,), embed_dim=8, heads=("eps",)).eval()
+    x, t = torch.randn(4, 1, 6), torch.rand(4)
+    clouds = [torch.randn(1, 60).repeat(4, 1), torch.randn(4, 60)]  # one cloud repeated; four clouds
+    for cond in clouds + clouds:
+        want = net(x, t, cond)["eps"]                  # grad enabled: no cache
+        with torch.no_grad():
+            got, again = net(x, t, cond)["eps"], net(x, t, cond)["eps"]
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(again, want, rtol=1e-5, atol=1e-6)
+    with torch.no_grad():
+        cond = clouds[1].clone()
+        before = net(x, t, cond)["eps"]
+        cond.mul_(2.0)                                  # modified in place: re-encoded
+        assert not torch.allclose(net(x, t, cond)["eps"], before)
+
+
 # --- sources -----------------------------------------------------------------------------------------
 def test_grasp_heuristic_points_at_the_centre(grasp_data):
     import pipeline.sources  # noqa: F401

@@ -66,6 +66,13 @@ class PointNetEncoder(nn.Module):
         return self.head(g)                                 # (B, out_dim)
 
 
+def encode_distinct(encoder: PointNetEncoder, flat: Tensor) -> Tensor:
+    """encoder over (B, P·3) clouds, computed once when every row is the same cloud."""
+    if flat.shape[0] > 1 and bool((flat == flat[:1]).all()):
+        return encoder(flat[:1].reshape(1, -1, 3)).expand(flat.shape[0], -1)
+    return encoder(flat.reshape(flat.shape[0], -1, 3))
+
+
 @dataclass
 class PointNetMLPConfig:
     """The residual MLP's fields (MLPConfig) plus the encoder's. cond_dim = num_points · 3,
@@ -114,11 +121,23 @@ class PointNetMLPNet(nn.Module):
         self.mlp = MLPNet(cfg.mlp_config())
 
     def encode(self, cond: Tensor) -> Tensor:
-        """(B, P·3) (or (B, P, 3)) -> (B, embed_dim)."""
+        """(B, P·3) (or (B, P, 3)) -> (B, embed_dim).
+
+        Sampling (no grad) calls the net K times with the same cond, usually one cloud
+        repeated for N grasps: there the encoding of each distinct cloud is computed once
+        and kept while the same cond tensor (unmodified: same version) comes back."""
         if cond is None or cond.shape[-1] not in (3, self.cfg.cond_dim):
             raise ValueError(f"cond: expected (B, {self.cfg.cond_dim}) points, got "
                              f"{None if cond is None else tuple(cond.shape)}")
-        return self.encoder(cond.reshape(cond.shape[0], -1, 3))
+        if torch.is_grad_enabled() or self.training:
+            return self.encoder(cond.reshape(cond.shape[0], -1, 3))
+        cached = getattr(self, "_cache", None)
+        if cached is not None and cached[0] is cond and cached[1] == cond._version:
+            return cached[2]
+        flat = cond.reshape(cond.shape[0], -1)
+        out = encode_distinct(self.encoder, flat)
+        self._cache = (cond, cond._version, out)   # holds cond: its storage cannot be reused
+        return out
 
     def forward(self, x: Tensor, t: Tensor | float, cond: Tensor | None = None) -> dict[str, Tensor]:
         return self.mlp(x, t, self.encode(cond))

@@ -127,6 +127,9 @@ class Cvae(nn.Module):
     def features(self, obs: Tensor) -> Tensor:
         """obs (B, To, O) -> (B, obs_flat): flattened, or the PointNet encoding of the last cloud."""
         if self.cfg.points:
+            if not torch.is_grad_enabled():  # sampling: one cloud repeated is encoded once
+                from pipeline.nets.pointnet import encode_distinct  # noqa: PLC0415
+                return encode_distinct(self.points_encoder, obs[:, -1])
             return self.points_encoder(obs[:, -1].reshape(obs.shape[0], self.cfg.points, 3))
         return obs.flatten(1)
 
