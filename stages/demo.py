@@ -125,8 +125,10 @@ BUDGETS: dict[str, dict[str, Budget]] = {
     "door-human": {
         "tiny": Budget(demos=0, cvae_steps=20, train_steps=20, batch_size=32, warmup_steps=5, steps=(5, 20),
                        episodes=2, seeds=(0,), envs=2, rerun_episodes=1),
-        "default": Budget(demos=0, cvae_steps=2000, train_steps=3000, batch_size=128, warmup_steps=200,
-                          steps=(5, 20, 80), episodes=20, seeds=(0, 1, 2), envs=10, down_dims=(64, 128, 256)),
+        # the scripted default's network and steps (what trains on 2 CPU cores), K = 5, 20, 80
+        "default": Budget(demos=0, cvae_steps=6000, train_steps=5000, batch_size=64, warmup_steps=200,
+                          steps=(5, 20, 80), episodes=20, seeds=(0, 1, 2), envs=20, net="mlp", hidden=512,
+                          depth=3),
         # the paper's scale: its U-Net widths and batch, 3 seeds x 100 episodes (hours on a CPU)
         "paper": Budget(demos=0, cvae_steps=10000, train_steps=50000, batch_size=256, warmup_steps=500,
                         steps=(5, 20, 80), episodes=100, seeds=(0, 1, 2), envs=25, down_dims=(256, 512, 1024),
