@@ -340,7 +340,10 @@ def evaluate(cfg, progress=None) -> Path:
     device = pick_device(cfg.device)
     target = resolve(cfg, device)
     data = _data_module()
-    objects = [o for o in data.load_grasp_dataset(target.dataset) if o.split in splits]
+    try:
+        objects = [o for o in data.load_grasp_dataset(target.dataset) if o.split in splits]
+    except ValueError as exc:  # DataError: names the file
+        raise StageError(str(exc)) from None
     if not objects:
         raise StageError(f"{target.dataset}: no objects in split(s) {', '.join(splits)}")
     final = out_folder(cfg, target)
@@ -350,7 +353,10 @@ def evaluate(cfg, progress=None) -> Path:
                 "device": str(device), "method": target.method, "source": target.source_ref}
     if final.exists() and not cfg.overwrite and manifest_is_current(final, "evaluate", resolved, target.inputs):
         return final
-    testers = {o.name: data.tester_for(target.dataset, o) for o in objects}
+    try:
+        testers = {o.name: data.tester_for(target.dataset, o) for o in objects}
+    except ValueError as exc:
+        raise StageError(str(exc)) from None
     total, done = len(target.steps) * len(cfg.seeds) * len(objects), 0
     rows = []
     with atomic_dir(final, overwrite=cfg.overwrite) as tmp:

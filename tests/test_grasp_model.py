@@ -281,6 +281,19 @@ def test_scoring_the_dataset_grasps_gives_emd_zero_and_their_labels(grasp_data):
     assert emd(flip[:1], objs[0].grasps[:1]) == pytest.approx(2.0)
 
 
+def test_the_data_sides_own_grasps_score_emd_zero_and_pass(tmp_path):
+    real = _real_data_module()
+    if real is None:
+        pytest.skip("pipeline/grasp/dataset.py (the data side) is not there yet")
+    from stages import grasp as stage
+    folder = real.make_procedural_dataset(tmp_path / "proc", num_objects=3, grasps_per_object=6, num_points=64, seed=1)
+    for o in real.load_grasp_dataset(folder):
+        sc = stage.score(o.grasps, o.grasps, real.tester_for(folder, o), seed=0)
+        assert sc["emd"] == pytest.approx(0.0, abs=1e-9)
+        # labelled good by the same test (the stored float32 6-vectors may flip a borderline one)
+        assert sc["success_rate"] >= 0.8 and sc["collided"] == 0.0, (o.name, sc)
+
+
 def test_evaluate_a_bare_source_and_a_run_with_rerun(grasp_data, workdirs):
     r = invoke("evaluate", "heuristic", "--task", "grasp", "--dataset", "tiny-grasp", "--grasps", 6,
                "--seeds", "0,1", "--split", "test,unseen", "--device", "cpu")
