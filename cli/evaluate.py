@@ -25,7 +25,8 @@ def _ints(text: str, option: str) -> tuple[int, ...]:
 def evaluate(
     target: str = typer.Argument(..., help="a run (folder under $BRIDGER_RUNS, or a path) or a bare source: "
                                            "heuristic | gaussian | cvae:RUN | dapg:PATH"),
-    task: Optional[str] = typer.Option(None, help="registered task, e.g. adroit-door (default: the run's)"),
+    task: Optional[str] = typer.Option(None, help="registered task, e.g. adroit-door, or grasp (with --dataset "
+                                                  "for a bare grasp source) (default: the run's)"),
     steps: str = typer.Option("1,2,5,10", help="diffusion steps K, comma-separated (a bare source: K = 0)"),
     episodes: int = typer.Option(10, help="episodes per seed"),
     seeds: str = typer.Option("0,1,2", help="evaluation seeds; episode e of seed s resets with s*10000+e"),

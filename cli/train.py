@@ -64,7 +64,8 @@ def train(
     eps_scale: float = typer.Option(1.0, help="c in ε(t) = c·(1−t) (the SDE sampler's diffusion)"),
     velocity: str = typer.Option("decomposed", help="bridger: decomposed (v, s) | standard (b, s)"),
     sampler: str = typer.Option("ode", help="bridger: sde | ode | heun (recorded for evaluation; ode is far better at small K, see README)"),
-    net: str = typer.Option("unet", help="unet | mlp"),
+    net: str = typer.Option("unet", help="unet | mlp (a grasp dataset always trains the pointnet net, "
+                                         "window 1/1/1; --hidden/--depth size its MLP)"),
     down_dims: str = typer.Option("256,512,1024", help="U-Net widths per level, comma list"),
     hidden: int = typer.Option(256, help="MLP width"),
     depth: int = typer.Option(3, help="MLP residual blocks"),
