@@ -1,8 +1,8 @@
 """Grasp generation cost: time to generate 100 grasps for one point cloud at K = 5, by method.
 
-Nets at the grasp study's default size (PointNet widths 64/128/256 -> 256 features, residual
-MLP width 256 × 3 blocks; the CVAE at width 128 with a 32/64/128 PointNet), untrained and
-randomly initialised: the cost does not depend on the weights. The cloud is 256 points.
+Nets at the grasp study's default size (PointNet widths 32/64/128 -> 128 features, residual
+MLP width 256 × 3 blocks; the CVAE at width 128 with a 32/64/128 -> 64 PointNet), untrained
+and randomly initialised: the cost does not depend on the weights. The cloud is 256 points.
 BRIDGeR and the residual policy include drawing their source's 100 samples (heuristic for
 BRIDGeR and residual: the cheapest informative source; BRIDGeR from the CVAE also timed);
 DDIM starts from N(0, I). Times are medians over repeated calls, one torch thread on CPU.

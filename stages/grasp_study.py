@@ -55,8 +55,8 @@ BUDGETS = {
     "tiny": GraspBudget(objects=6, grasps_per_object=8, points=64, cvae_steps=20, cvae_hidden=32, train_steps=20,
                         batch_size=16, hidden=32, depth=1, lr=1e-3, warmup_steps=5, eval_grasps=4, seeds=(0,),
                         steps=(1, 2)),
-    "default": GraspBudget(objects=24, grasps_per_object=64, points=256, cvae_steps=1000, cvae_hidden=128,
-                           train_steps=1000, batch_size=128, hidden=256, depth=3, lr=1e-3, warmup_steps=100,
+    "default": GraspBudget(objects=24, grasps_per_object=64, points=128, cvae_steps=1500, cvae_hidden=128,
+                           train_steps=1500, batch_size=64, hidden=256, depth=3, lr=1e-3, warmup_steps=100,
                            eval_grasps=32, seeds=(0, 1)),
 }
 

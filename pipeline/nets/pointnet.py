@@ -1,13 +1,15 @@
 """A PointNet-style point-cloud encoder (Qi et al. 2017) and a net that conditions on it.
 
-    enc = PointNetEncoder(widths=(64, 128, 256), out_dim=256, global_concat=True)
+    enc = PointNetEncoder(widths=(32, 64, 128), out_dim=128, global_concat=False)
     enc(points (B, P, 3)) -> (B, out_dim)
 
 A shared per-point MLP (the same Linear layers applied to every point) lifts each point to
 widths[-1] features; a max pool over the points gives the global feature g. With
 `global_concat` a second shared MLP sees every point's features concatenated with g (the
 segmentation network's trick: each point's feature knows the shape around it) and is max
-pooled again. A linear layer maps to out_dim. Max pooling makes the encoding invariant to
+pooled again. A linear layer maps to out_dim. The defaults (32/64/128 -> 128, no second
+stage) are sized for CPU training: with 64/128/256 and the second stage a training step of
+128 clouds × 256 points took 1.04 s on one core here, against 0.04–0.07 s. Max pooling makes the encoding invariant to
 the order of the points (tests/test_grasp_model.py checks it).
 
 `PointNetMLPNet` (kind "pointnet") is the common net interface for point-cloud observations:
@@ -42,8 +44,8 @@ def _shared_mlp(n_in: int, widths: tuple[int, ...], activation: str) -> nn.Seque
 class PointNetEncoder(nn.Module):
     """points (B, P, 3) -> (B, out_dim), invariant to the order of the P points."""
 
-    def __init__(self, widths: tuple[int, ...] = (64, 128, 256), out_dim: int = 256,
-                 global_concat: bool = True, activation: str = "mish", point_dim: int = 3):
+    def __init__(self, widths: tuple[int, ...] = (32, 64, 128), out_dim: int = 128,
+                 global_concat: bool = False, activation: str = "mish", point_dim: int = 3):
         super().__init__()
         widths = tuple(int(w) for w in widths)
         if not widths or min(widths) < 1 or out_dim < 1:
@@ -86,9 +88,9 @@ class PointNetMLPConfig:
     time_embed_dim: int = 64
     heads: tuple[str, ...] = ("v", "s")
     activation: str = "mish"
-    point_widths: tuple[int, ...] = (64, 128, 256)
-    embed_dim: int = 256
-    global_concat: bool = True
+    point_widths: tuple[int, ...] = (32, 64, 128)
+    embed_dim: int = 128
+    global_concat: bool = False
 
     def __post_init__(self):
         self.heads = as_heads(self.heads)

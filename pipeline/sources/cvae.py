@@ -145,10 +145,14 @@ class Cvae(nn.Module):
     def loss(self, action: Tensor, obs: Tensor, beta: float,
              generator: torch.Generator | None = None) -> tuple[Tensor, dict[str, float]]:
         """Negative ELBO per action element; parts: recon (MSE), kl (nats per chunk)."""
-        mu, logvar = self.encode(action, obs)
+        feats = self.features(obs)                  # once for the encoder and the decoder
+        h = self.encoder(torch.cat([action.flatten(1), feats], 1))
+        mu, logvar = h.chunk(2, dim=1)
+        logvar = logvar.clamp(-10.0, 10.0)
         eps = torch.randn(mu.shape, device=mu.device, dtype=mu.dtype, generator=generator)
         z = mu + torch.exp(0.5 * logvar) * eps
-        recon = F.mse_loss(self.decode(z, obs), action)
+        decoded = self.decoder(torch.cat([z, feats], 1)).view(-1, self.cfg.pred_horizon, self.cfg.action_dim)
+        recon = F.mse_loss(decoded, action)
         kl = 0.5 * (mu.pow(2) + logvar.exp() - 1.0 - logvar).sum(1).mean()
         loss = recon + beta * kl / self.cfg.action_flat
         return loss, {"recon": float(recon.detach()), "kl": float(kl.detach())}
