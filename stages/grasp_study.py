@@ -169,6 +169,7 @@ def run(cfg: GraspStudyConfig, log: Log | None = None) -> GraspStudyResult:
     import torch  # noqa: PLC0415
 
     previous_threads = torch.get_num_threads()
+    torch.set_num_threads(cfg.threads)  # also for the CVAE fit (two threads crawl on a loaded machine)
     with _dirs(out):
         try:
             skipped["data"] = make_data(out, b, cfg.seed, cfg.overwrite, log)
