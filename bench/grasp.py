@@ -43,6 +43,14 @@ def agreement(tester, poses: np.ndarray, labels: np.ndarray) -> dict:
             "tests_per_s": len(poses) / dt, "simulated_per_s": int(sim.sum()) / dt, "wall_s": dt}
 
 
+def first_config():
+    """The grasp test as first written (box fingers over the whole finger length, friction 1.0,
+    no start clearance, no slip limit): the "before" row."""
+    from pipeline.grasp.mujoco_test import GraspTestConfig
+
+    return GraspTestConfig(gripper="boxes", friction=1.0, start_clearance=0.0, max_slip_rad=None)
+
+
 def acronym_agreement(n: int = 100, seed: int = 0, config=None, modes=("hull", "pieces")) -> dict:
     from pipeline.grasp.acronym import load_grasps
     from pipeline.grasp.decompose import convex_decomposition
@@ -99,14 +107,15 @@ def procedural_rate(n: int = 200) -> dict:
 def markdown(fig: dict) -> str:
     lines = ["| object | collision model | good pass | bad fail | agreement | good/bad start in collision | tests/s (simulated/s) |",
              "|---|---|---|---|---|---|---|"]
-    for name, rec in fig["acronym"].items():
-        for mode, r in rec.items():
-            if not isinstance(r, dict):
-                continue
-            label = mode + (f" ({r['pieces']} pieces)" if "pieces" in r else "")
-            lines.append(f"| {name} | {label} | {r['good_pass']}/{r['good']} | {r['bad_fail']}/{r['bad']} | "
-                         f"{r['agreement']:.2f} | {r['good_collided']}/{r['bad_collided']} | "
-                         f"{r['tests_per_s']:.0f} ({r['simulated_per_s']:.0f}) |")
+    for key, model in (("acronym_first_model", "first model"), ("acronym", "current default")):
+        for name, rec in fig.get(key, {}).items():
+            for mode, r in rec.items():
+                if not isinstance(r, dict):
+                    continue
+                label = f"{model}, {mode}" + (f" ({r['pieces']} pieces)" if "pieces" in r else "")
+                lines.append(f"| {name} | {label} | {r['good_pass']}/{r['good']} | {r['bad_fail']}/{r['bad']} | "
+                             f"{r['agreement']:.2f} | {r['good_collided']}/{r['bad_collided']} | "
+                             f"{r['tests_per_s']:.0f} ({r['simulated_per_s']:.0f}) |")
     lines.append("")
     for cat, r in fig["procedural"].items():
         lines.append(f"procedural {cat}: {r['tests_per_s']:.0f} tests/s ({r['simulated_per_s']:.0f} simulated/s), "
@@ -115,7 +124,8 @@ def markdown(fig: dict) -> str:
 
 
 def run(out: Path, n: int = 100) -> dict:
-    fig = {"acronym": acronym_agreement(n), "procedural": procedural_rate(), "n_per_label": n}
+    fig = {"acronym": acronym_agreement(n), "acronym_first_model": acronym_agreement(n, config=first_config()),
+           "procedural": procedural_rate(), "n_per_label": n}
     Path(out).mkdir(parents=True, exist_ok=True)
     (Path(out) / "grasp.md").write_text(markdown(fig))
     return fig

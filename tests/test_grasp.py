@@ -247,3 +247,69 @@ def test_mujoco_mesh_hull_in_object_frame(acronym):
     np.testing.assert_allclose(verts.max(0), mesh.bounds[1], atol=1e-6)
     r = tester.test(g.transforms[:20])
     assert not (r.success & r.collided).any() and r.collided.any()
+
+
+def test_mujoco_start_clearance_and_slip_rules():
+    """A box 78 mm wide leaves 1 mm per open finger: rejected at the start under the default
+    2 mm clearance, tested (and held) without it; the slip limit fails a grasp far from the
+    centre of mass that lets the object turn in the hand."""
+    from pipeline.grasp.mujoco_test import GraspTestConfig, GraspTester
+
+    wide = GraspTester.box([0.039, 0.02, 0.02], mass=0.05)
+    r = wide.test(_top_down([0, 0, 0])[None])
+    assert r.collided.tolist() == [True]
+    lax = GraspTester.box([0.039, 0.02, 0.02], mass=0.05, config=GraspTestConfig(start_clearance=0.0))
+    assert lax.test(_top_down([0, 0, 0])[None]).success.tolist() == [True]
+    # a long bar held 12 cm from its centre without torsional friction swings down in the hand
+    # (~0.9 rad) yet still touches both fingers: it passes without the slip limit and fails
+    # with the default 0.25 rad one (the simulation is deterministic)
+    weak = dict(torsional=0.0)
+    slack = GraspTester.box([0.15, 0.015, 0.015], mass=0.1, config=GraspTestConfig(max_slip_rad=None, **weak))
+    pose = _top_down([0.12, 0, 0.0])
+    pose[:3, :3] = np.array([[0, 1.0, 0], [1.0, 0, 0], [0, 0, -1.0]])  # fingers close along world y
+    held, _ = slack.test_one(pose)
+    turned = slack.last_slip[1]
+    assert held and turned > 0.5
+    strict = GraspTester.box([0.15, 0.015, 0.015], mass=0.1, config=GraspTestConfig(**weak))
+    assert strict.test_one(pose) == (False, False)
+
+
+def test_panda_gripper_shape():
+    """The default gripper's finger pads: flat inner faces at x = ±0.04 (open) only over
+    z in [0.0946, 0.1122], 17.5 mm wide; a thin plate below the pads is not touched."""
+    import mujoco
+
+    from pipeline.grasp.mujoco_test import GraspTester
+
+    t = GraspTester.box([0.01, 0.01, 0.01])
+    m, d = t.model, t.data
+    mujoco.mj_resetData(m, d)
+    d.qpos[t._jl] = d.qpos[t._jr] = 0.04
+    d.qpos[t._hand:t._hand + 3] = [0, 0, 1.0]  # far from the box
+    d.qpos[t._hand + 3:t._hand + 7] = [1, 0, 0, 0]
+    mujoco.mj_forward(m, d)
+    g = t._fl
+    adr, n = m.mesh_vertadr[m.geom_dataid[g]], m.mesh_vertnum[m.geom_dataid[g]]
+    v = d.geom_xpos[g] + m.mesh_vert[adr:adr + n] @ d.geom_xmat[g].reshape(3, 3).T - [0, 0, 1.0]
+    inner = v[np.isclose(v[:, 0], 0.04, atol=1e-6)]
+    assert inner[:, 2].min() == pytest.approx(0.0946, abs=1e-6) and inner[:, 2].max() == pytest.approx(0.1122, abs=1e-6)
+    assert np.ptp(inner[:, 1]) == pytest.approx(0.0174, abs=1e-6)
+    assert v[:, 0].min() == pytest.approx(0.04, abs=1e-6)
+
+
+@pytest.mark.slow
+def test_agreement_with_acronym_labels_on_the_real_objects(acronym):
+    """bench/grasp.py's measurement on a smaller sample (30 good + 30 bad per object, seed 2;
+    CoACD pieces, cached under ~/.cache/bridger/coacd; the first run decomposes, ~1-2 min).
+    Measured with n = 100 (seed 0): mug 68/100 good pass, 91/100 bad fail; table 59/100,
+    91/100. The floors here leave room for the smaller sample."""
+    from pipeline.grasp.mujoco_test import GraspTester
+
+    for name in ("mug", "table"):
+        g, mesh = acronym[name]
+        rng = np.random.default_rng(2)
+        idx = np.concatenate([rng.choice(np.flatnonzero(g.labels), 30, replace=False),
+                              rng.choice(np.flatnonzero(~g.labels), 30, replace=False)])
+        r = GraspTester.mesh(mesh, g.mass).test(g.transforms[idx])
+        good_pass, bad_fail = r.success[:30].mean(), (~r.success[30:]).mean()
+        assert good_pass > 0.4 and bad_fail > 0.7 and (good_pass + bad_fail) / 2 > 0.65, (name, good_pass, bad_fail)

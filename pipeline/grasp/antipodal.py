@@ -32,7 +32,7 @@ MAX_WIDTH = 0.08  # m, Panda opening
 @dataclass
 class AntipodalConfig:
     friction: float = 0.5  # friction-cone half-angle = atan(friction) (~26.6 deg)
-    max_width: float = MAX_WIDTH - 0.004  # leave room for the fingers to clear the object
+    max_width: float = MAX_WIDTH - 0.006  # the open fingers must clear the object (start_clearance)
     min_width: float = 0.002
     depth_jitter: float = 0.02  # m: fingertip midpoint pushed up to this much past the contacts
     trans_sigma: float = 0.0  # m, optional translation jitter
