@@ -7,8 +7,10 @@ mode "top" 1.00, mode "side" 0.94 (fails 37, 39, 43), modes drawn at random 1.00
 horizon (predict 16, execute 8), seeds 0..19: door 0.30 (seeds 20..39: 0.30); it grasps the
 lever, turns the latch and pulls the door ajar (> 0.3 rad) on 20 of 20 seeds by step ~110,
 then lets go, backs off, goes round the free edge and pushes from behind; the failures run
-out of time or let the door swing back. Hammer 0.0 on seeds 0..19: it grasps the hammer
-and lifts it over 10 cm on 13 of 20 seeds, but the wrist swing never reaches the nail.
+out of time or let the door swing back. Hammer 0.20 on seeds 0..19 and on 20..49 (paper:
+0.11): it grasps the hammer and lifts the head over 14 cm on 20 of 20 seeds (the nail sits
+10-25 cm up), then swings it into the nail, back and again; most failures drop the hammer
+on a hit or hit the nail off-centre.
 """
 from __future__ import annotations
 
@@ -173,12 +175,13 @@ def test_heuristic_door_turns_the_latch_and_pulls_the_door_ajar():
 
 
 @pytest.mark.slow
-def test_heuristic_hammer_grasps_and_lifts_the_hammer():
+def test_heuristic_hammer_lifts_the_hammer_and_drives_some_nails():
     tops: list = []
-    _heuristic_rate("adroit-hammer", range(5), max_door=tops)
-    # measured max hammer heights 0.20, 0.21, 0.19, 0.20, 0.05 (rests at 0.035 m); it never reaches the nail
-    assert sum(t > 0.1 for t in tops) >= 3, tops   # measured 4 of 5 (13 of 20 on 0..19)
-    # its success rate, measured 0.0 (the swing never reaches the nail), is reported, not asserted
+    rate = _heuristic_rate("adroit-hammer", range(20), max_door=tops)
+    # measured: the hammer body (rests at 0.035 m) rises to 0.15-0.35 m on every seed
+    assert sum(t > 0.1 for t in tops) >= 18, tops
+    # measured 4/20 (0.20; 6/30 on seeds 20..49); the paper's heuristic: 0.11
+    assert 2 <= round(rate * 20) <= 7, (rate, tops)
 
 
 @pytest.mark.slow

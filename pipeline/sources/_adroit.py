@@ -46,6 +46,29 @@ LATCH_IN_HINGE = np.array([-0.46, 0.0, -0.025])
 HAMMER_OBS_DIM, HAMMER_ACT_DIM = 46, 26
 HAMMER_Q = slice(0, 26)
 HAMMER_PALM, HAMMER_OBJ, HAMMER_ROT, HAMMER_NAIL = slice(33, 36), slice(36, 39), slice(39, 42), slice(42, 45)
+# The hammer head (site "tool") in the hammer body's frame: at reset the body sits at
+# (0, -0.2, 0.035) with the head at (-0.2, -0.16, 0.035) and body axes x, -z, y.
+HAMMER_HEAD_OFFSET = np.array([-0.2, 0.0, -0.04])
+
+
+def euler_to_mat(e: np.ndarray) -> np.ndarray:
+    """(..., 3) Euler angles as the Adroit envs observe them (gymnasium_robotics' quat2euler)
+    -> (..., 3, 3) rotation matrices R = Rx(e0) Ry(e1) Rz(e2)."""
+    e = np.asarray(e, dtype=np.float64)
+    c, s = np.cos(e), np.sin(e)
+    one, zero = np.ones(e.shape[:-1]), np.zeros(e.shape[:-1])
+
+    def mat(rows):
+        return np.stack([np.stack(r, -1) for r in rows], -2)
+    rx = mat([[one, zero, zero], [zero, c[..., 0], -s[..., 0]], [zero, s[..., 0], c[..., 0]]])
+    ry = mat([[c[..., 1], zero, s[..., 1]], [zero, one, zero], [-s[..., 1], zero, c[..., 1]]])
+    rz = mat([[c[..., 2], -s[..., 2], zero], [s[..., 2], c[..., 2], zero], [zero, zero, one]])
+    return rx @ ry @ rz
+
+
+def hammer_head(obs: np.ndarray) -> np.ndarray:
+    """(B, 46) raw hammer observations -> (B, 3) world position of the hammer head."""
+    return obs[:, HAMMER_OBJ] + np.einsum("bij,j->bi", euler_to_mat(obs[:, HAMMER_ROT]), HAMMER_HEAD_OFFSET)
 
 
 def to_action(ctrl: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

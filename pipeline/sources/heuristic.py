@@ -4,11 +4,14 @@
           kept a little ahead of the observed latch angle, palm following the handle's
           swing), pull back; once the door is ajar, let go, go round its free edge and push
           it open from behind (door normal from the observed hinge angle);
-  hammer: move the hand towards the hammer, close the hand, raise the arm until the hammer
-          is 15 cm up, rotate the wrist to swing.
+  hammer: move the hand down onto the hammer's handle (it always starts at the same place),
+          close the hand, raise the arm until the head (from the observed hammer pose) is
+          at the nail's height, then swing the arm sideways into the nail, back, and again;
+          a hammer dropped on the table is reached for again.
 
-Measured (predict 16, execute 8, seeds 0..19): door 0.30, hammer 0.0 (the hammer is lifted
-on most seeds but the swing never reaches the nail).
+Measured (predict 16, execute 8): door 0.30 (seeds 0..19), hammer 0.20 (seeds 0..19 and
+20..49); the paper reports 0.22 and 0.11. Most hammer failures drop the hammer on a hit or
+hit the nail off-centre.
 
 Deliberately crude: from the newest observation of the window only, pick a phase (palm to
 target distance, whether the fingers are closed, latch / door angle) and return an
@@ -79,12 +82,19 @@ class HeuristicSource:
     HOLD_PUSH = (0.0, 0.0, -0.03)
     ROLL = 1.2
     ROLL_LEAD = 0.6
-    # hammer heuristic constants
-    H_CLOSED_AT = 0.6
-    H_LIFTED = 0.15
-    H_LIFT = 0.5
-    H_DOWN = -0.6
-    H_UP = 0.5
+    # hammer heuristic constants (joint targets ARRx, ARRy, WRJ1, WRJ0 in rad; metres)
+    H_CLOSED_AT = 0.6                    # mean finger flexion of a closed hand
+    H_REACH = (0.2, -0.04, 0.1, 0.15)   # arm down over the handle, wrist tilted to it
+    H_LOW = 0.025                        # palm this close above the hammer: close the hand
+    H_LOST_Z = 0.04                      # hammer back on the table while the hand is up
+    H_KZ = 3.0                           # ARRx change per metre the head is below the nail
+    H_MAX_STEP = 0.2                     # ... at most, per chunk
+    H_RAISED = 0.03                      # head within this of the nail's height: swing
+    H_SWING = -0.3                       # ARRy of the swing (its joint limit)
+    H_BACK_AT = -0.25                    # swung this far: come back (ARRy 0), then again
+    H_WRIST = -0.15                      # WRJ1 while striking
+    H_ROLL = (-0.18, -1.8)               # WRJ0 = a + b (nail height - 0.113): keep the head level
+    H_ARM_RATIO = (1.0, 1.85)            # joint / actuator target ratio of ARRx, ARRy when held
 
     def __init__(self, ctx: SourceContext, noise: float = DEFAULT_NOISE):
         if ctx.task not in TASKS:
@@ -165,25 +175,28 @@ class HeuristicSource:
 
     def _hammer(self, o: np.ndarray) -> np.ndarray:
         q = o[:, A.HAMMER_Q].copy()                         # ARRx, ARRy, WRJ1, WRJ0, hand (22)
-        rel = o[:, A.HAMMER_OBJ] - o[:, A.HAMMER_PALM] + np.array([0.0, 0.0, 0.03])
-        dist = np.linalg.norm(rel, axis=1)
+        obj, palm = o[:, A.HAMMER_OBJ], o[:, A.HAMMER_PALM]
+        nail_z = o[:, A.HAMMER_NAIL][:, 2]
         closed = o[:, [5, 9, 13, 18]].mean(axis=1) > self.H_CLOSED_AT
-        lifted = o[:, A.HAMMER_OBJ][:, 2] > self.H_LIFTED
+        low = palm[:, 2] < obj[:, 2] + self.H_LOW
+        lost = closed & (obj[:, 2] < self.H_LOST_Z) & (palm[:, 2] > obj[:, 2] + 0.06)
+        reach = (~low & ~closed) | lost                      # move the hand down onto the handle
+        strike = closed & ~lost                              # (between: low and open -> close the hand)
         goal = q.copy()
-        reach = dist > 0.06
-        dq = (self.reach @ rel.T).T
-        goal[:, :2] = np.where(reach[:, None], q[:, :2] + dq, q[:, :2])
+        goal[:, :4] = np.where(reach[:, None], np.array(self.H_REACH), q[:, :4])
         goal[:, 4:] = np.where(reach[:, None], np.zeros(22), _CLOSED)
-        # lift the hammer by raising the arm, then swing: flex the wrist down towards the nail
-        lift = ~reach & closed & ~lifted
-        goal[:, 0] = np.where(lift, q[:, 0] - self.H_LIFT, goal[:, 0])
-        swing = ~reach & closed & lifted
-        phase = (q[:, 3] > 0.0)                             # wrist up -> swing down, and back
-        goal[:, 3] = np.where(swing, np.where(phase, self.H_DOWN, self.H_UP), goal[:, 3])
+        # raise the arm (ARRx < 0 is up) until the head is at the nail's height, then swing
+        head = A.hammer_head(o)
+        arrx = q[:, 0] - np.clip(self.H_KZ * (nail_z - head[:, 2]), -self.H_MAX_STEP, self.H_MAX_STEP)
+        raised = head[:, 2] > nail_z - self.H_RAISED
+        arry = np.where(raised & (q[:, 1] > self.H_BACK_AT), self.H_SWING, 0.0)
+        roll = self.H_ROLL[0] + self.H_ROLL[1] * (nail_z - 0.113)
+        hit = np.stack([arrx, arry, np.full_like(arrx, self.H_WRIST), roll], axis=1)
+        goal[:, :4] = np.where(strike[:, None], hit, goal[:, :4])
         c = goal.copy()
+        c[:, :2] = goal[:, :2] / np.array(self.H_ARM_RATIO)
         start = q.copy()
-        c[:, :2] = goal[:, :2] / 2.5
-        start[:, :2] = q[:, :2] / 2.5
+        start[:, :4] = c[:, :4]                               # arm and wrist: the target at once
         return A.to_action(self._ramp(start, c), self.lo, self.hi)
 
     # ------------------------------------------------------------------ Source protocol
