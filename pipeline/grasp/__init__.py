@@ -1,5 +1,13 @@
-"""6-DoF grasp generation: ACRONYM reading, SE(3) maps, the heuristic grasp source and a
-MuJoCo grasp test (paper §V grasp generation, Appendix C grasp heuristic).
+"""6-DoF grasp generation: ACRONYM reading, SE(3) maps, the heuristic grasp source, a
+MuJoCo grasp test (paper §V grasp generation, Appendix C grasp heuristic) and grasp data.
+
+Modules: ``acronym`` (grasp files, OBJ meshes, surface sampling), ``se3`` (log/exp, pose
+6-vectors, grasp distance, EMD), ``heuristic`` (the Appendix C source), ``mujoco_test``
+(:class:`GraspTester`), ``decompose`` (CoACD convex pieces, cached), ``procedural``
+(box/cylinder/sphere compositions in eight categories), ``antipodal`` (antipodal grasp
+sampling labelled by the test), ``dataset`` (grasp datasets: ``load_grasp_dataset``,
+``tester_for``, ``make_procedural_dataset``, ``make_acronym_dataset``). The heavy modules
+(MuJoCo, CoACD) are not imported here.
 
 Frames: every pose here is a 4x4 homogeneous transform ``T`` (numpy float64) mapping points
 from the Panda gripper frame to the object (mesh) frame, ``p_obj = T[:3,:3] @ p_grip + T[:3,3]``.

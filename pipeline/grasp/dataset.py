@@ -208,8 +208,7 @@ def _write_all(folder: Path, episodes: list[Episode], records: list[dict], specs
                       obs_names=None, action_names=["x", "y", "z", "rx", "ry", "rz"])
     meta["grasp"] = {**grasp_meta, "objects": records}
     write_dataset(folder, steps, meta, progress=progress("writing", len(steps)))
-    add_foxglove_channels(folder / MCAP_FILE, steps, grasp_meta["num_points"],
-                          [r["name"] for r in records])
+    add_foxglove_channels(folder / MCAP_FILE, steps)
     return meta
 
 
@@ -499,7 +498,7 @@ def _quat_xyzw(R: np.ndarray) -> np.ndarray:
     return Rotation.from_matrix(R).as_quat()  # x, y, z, w
 
 
-def add_foxglove_channels(path: str | Path, steps: Steps, num_points: int, names: list[str]) -> None:
+def add_foxglove_channels(path: str | Path, steps: Steps) -> None:
     """Rewrite the MCAP at ``path`` with its records unchanged plus the three Foxglove
     channels (see the module docstring); log times are the dataset times of the steps."""
     from mcap.reader import make_reader
@@ -583,7 +582,6 @@ def add_foxglove_channels(path: str | Path, steps: Steps, num_points: int, names
             seq[topic] += 1
         writer.finish()
     os.replace(tmp, path)
-    del names
 
 
 __all__ = ["GraspObject", "load_grasp_dataset", "tester_for", "tester_config",

@@ -285,7 +285,7 @@ def _ray_part(p: dict, o: np.ndarray, d: np.ndarray):
         ok = disc >= 0
         sq = np.sqrt(np.where(ok, disc, 0.0))
         t0, t1 = np.where(ok, -b - sq, np.inf), np.where(ok, -b + sq, -np.inf)
-        ex = lo + t1[:, None] * ld
+        ex = lo + np.where(np.isfinite(t1), t1, 0.0)[:, None] * ld
         nrm = ex / s[0]
     else:
         if p["type"] == "box":
@@ -328,7 +328,7 @@ def _ray_part(p: dict, o: np.ndarray, d: np.ndarray):
     miss = ~(t0 <= t1)
     t0 = np.where(miss, inf, t0)
     t1 = np.where(miss, -inf, t1)
-    return t0, t1, np.nan_to_num(nrm) @ R.T
+    return t0, t1, np.nan_to_num(nrm, nan=0.0, posinf=0.0, neginf=0.0) @ R.T
 
 
 def ray_exit(parts: list, origins: np.ndarray, dirs: np.ndarray, eps: float = 1e-7):
