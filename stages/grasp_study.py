@@ -49,6 +49,10 @@ class GraspBudget:
     eval_grasps: int
     seeds: tuple[int, ...]
     steps: tuple[int, ...] = (1, 2, 5, 10)
+    # the CVAE's KL weight: at 1 its posterior collapsed on the grasp 6-vector (KL 0.0002
+    # nats, every sample the mean grasp, at the object's centre: EMD 1.51, success 0); 0.1
+    # kept the latent (KL 3.0; EMD 0.64, success 0.04 as a bare source), measured here
+    cvae_beta: float = 0.1
 
 
 BUDGETS = {
@@ -176,7 +180,7 @@ def run(cfg: GraspStudyConfig, log: Log | None = None) -> GraspStudyResult:
             from stages import fit_source  # noqa: PLC0415
             res = fit_source.run(fit_source.FitSourceConfig(
                 dataset=DATASET, kind="cvae", out=CVAE, steps=b.cvae_steps, batch_size=b.batch_size,
-                hidden=b.cvae_hidden, depth=2, latent_dim=8, seed=cfg.seed, device=cfg.device,
+                hidden=b.cvae_hidden, depth=2, latent_dim=8, beta=b.cvae_beta, seed=cfg.seed, device=cfg.device,
                 overwrite=cfg.overwrite))
             skipped["fit-source"] = res.skipped
             log(f"fit-source: {'current' if res.skipped else 'fitted'} {res.folder.name} "
