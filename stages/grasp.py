@@ -328,9 +328,11 @@ def summarize(df: pl.DataFrame) -> dict:
     return out
 
 
-def evaluate(cfg, progress=None) -> Path:
+def evaluate(cfg, progress=None, replace_stale: bool = False) -> Path:
     """The grasp evaluation of `cfg` (a stages.evaluate.EvalConfig); returns the folder.
-    progress(done, total, successes_so_far_fraction) after each object batch."""
+    progress(done, total, successes_so_far_fraction) after each object batch. An existing
+    folder is kept when its manifest is current; otherwise it needs cfg.overwrite, or
+    `replace_stale` (the grasp study replaces its own stale evaluations)."""
     from stages.evaluate import pick_device  # noqa: PLC0415
 
     t_start = time.perf_counter()
@@ -359,7 +361,7 @@ def evaluate(cfg, progress=None) -> Path:
         raise StageError(str(exc)) from None
     total, done = len(target.steps) * len(cfg.seeds) * len(objects), 0
     rows = []
-    with atomic_dir(final, overwrite=cfg.overwrite) as tmp:
+    with atomic_dir(final, overwrite=cfg.overwrite or replace_stale) as tmp:
         rrd = GraspRrd(tmp / RRD_FILE) if cfg.rerun else None
         try:
             if rrd is not None:

@@ -19,6 +19,7 @@ run with the same budget does nothing; overwrite=True redoes everything.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import shutil
@@ -148,6 +149,18 @@ def make_data(out: Path, b: GraspBudget, seed: int, overwrite: bool, log: Log) -
     return False
 
 
+def _cvae_current(fcfg) -> bool:
+    """Whether the study's CVAE run is current (fit_source would skip it)."""
+    from pipeline.data.dataset import META_FILE, TABLE_FILE, load_meta  # noqa: PLC0415
+    from stages import fit_source  # noqa: PLC0415
+    from stages.common import manifest_is_current  # noqa: PLC0415
+
+    ds = fit_source.dataset_folder(fcfg.dataset)
+    return manifest_is_current(fit_source._out_folder(fcfg, ds), fit_source.STAGE,
+                               fit_source.resolved(fcfg, load_meta(ds), ds),
+                               {"steps": ds / TABLE_FILE, "meta": ds / META_FILE})
+
+
 def _train_cfg(m: Model, b: GraspBudget, cfg: GraspStudyConfig):
     from stages import train as train_stage  # noqa: PLC0415
     from stages.grasp import grasp_train_config  # noqa: PLC0415
@@ -178,10 +191,10 @@ def run(cfg: GraspStudyConfig, log: Log | None = None) -> GraspStudyResult:
         try:
             skipped["data"] = make_data(out, b, cfg.seed, cfg.overwrite, log)
             from stages import fit_source  # noqa: PLC0415
-            res = fit_source.run(fit_source.FitSourceConfig(
+            fcfg = fit_source.FitSourceConfig(
                 dataset=DATASET, kind="cvae", out=CVAE, steps=b.cvae_steps, batch_size=b.batch_size,
-                hidden=b.cvae_hidden, depth=2, latent_dim=8, beta=b.cvae_beta, seed=cfg.seed, device=cfg.device,
-                overwrite=cfg.overwrite))
+                hidden=b.cvae_hidden, depth=2, latent_dim=8, beta=b.cvae_beta, seed=cfg.seed, device=cfg.device)
+            res = fit_source.run(dataclasses.replace(fcfg, overwrite=cfg.overwrite or not _cvae_current(fcfg)))
             skipped["fit-source"] = res.skipped
             log(f"fit-source: {'current' if res.skipped else 'fitted'} {res.folder.name} "
                 f"({res.figures.get('params', '?')} parameters)")
@@ -192,21 +205,22 @@ def run(cfg: GraspStudyConfig, log: Log | None = None) -> GraspStudyResult:
                 current = not cfg.overwrite and train_is_current(tcfg)
                 if not current:
                     t = time.perf_counter()
-                    train_stage.train_and_save(__import__("dataclasses").replace(tcfg, overwrite=True))
+                    train_stage.train_and_save(dataclasses.replace(tcfg, overwrite=True))
                     log(f"train: {m.name} in {time.perf_counter() - t:.0f} s")
                 skipped[f"train {m.name}"] = current
             from stages import evaluate as ev  # noqa: PLC0415
+            from stages.grasp import evaluate as grasp_evaluate  # noqa: PLC0415
             folders = []
             common = dict(steps=b.steps, seeds=b.seeds, grasps=b.eval_grasps, splits=("test", "unseen"),
                           device=cfg.device, overwrite=cfg.overwrite, dataset=DATASET)
             for m in MODELS:
                 t = time.perf_counter()
-                folders.append(ev.run(ev.EvalConfig(target=m.name, **common)))
+                folders.append(grasp_evaluate(ev.EvalConfig(target=m.name, **common), replace_stale=True))
                 log(f"evaluate: {m.name} ({time.perf_counter() - t:.0f} s)")
             for src in BARE:
                 ref = f"cvae:{CVAE}" if src == "cvae" else src
-                folders.append(ev.run(ev.EvalConfig(target=ref, task="grasp", out=f"eval-grasp-{src}",
-                                                    **{**common, "steps": (0,)})))
+                folders.append(grasp_evaluate(ev.EvalConfig(target=ref, task="grasp", out=f"eval-grasp-{src}",
+                                                            **{**common, "steps": (0,)}), replace_stale=True))
             from stages import report  # noqa: PLC0415
             rep = report.run(report.ReportConfig(inputs=tuple(str(f) for f in folders), out=str(out / "report")))
         finally:
