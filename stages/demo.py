@@ -116,8 +116,8 @@ BUDGETS: dict[str, dict[str, Budget]] = {
     "adroit-expert": {
         "tiny": Budget(demos=2, cvae_steps=20, train_steps=20, batch_size=32, warmup_steps=5, steps=(5, 20),
                        episodes=2, seeds=(0,), envs=2, rerun_episodes=1, net="mlp", hidden=64),
-        "default": Budget(demos=25, cvae_steps=2000, train_steps=3000, batch_size=128, warmup_steps=200,
-                          steps=(5, 20, 80), episodes=20, seeds=(0, 1, 2), envs=10, net="mlp", hidden=512),
+        "default": Budget(demos=25, cvae_steps=3000, train_steps=3000, batch_size=64, warmup_steps=200,
+                          steps=(5, 20, 80), episodes=20, seeds=(0, 1, 2), envs=20, net="mlp", hidden=512),
         "paper": Budget(demos=25, cvae_steps=10000, train_steps=50000, batch_size=256, warmup_steps=500,
                         steps=(5, 20, 80), episodes=100, seeds=(0, 1, 2), envs=25, down_dims=(256, 512, 1024),
                         cvae_hidden=1024, lr=1e-4),
