@@ -12,7 +12,6 @@ import contextlib
 import hashlib
 import json
 import os
-import shutil
 import subprocess
 import sys
 import time
@@ -20,6 +19,8 @@ import uuid
 from importlib import metadata
 from pathlib import Path
 from typing import Any, Iterator
+
+from pipeline.atomic import atomic_dir as _atomic_dir
 
 try:
     import click
@@ -150,21 +151,7 @@ def atomic_dir(final: str | Path, overwrite: bool = False) -> Iterator[Path]:
 
     On any exception the temporary folder is removed and `final` is untouched.
     """
-    final = Path(final)
-    if final.exists() and not overwrite:
-        raise StageError(f"{final}: already exists (pass --overwrite to replace it)")
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = final.with_name(f".{final.name}.tmp-{uuid.uuid4().hex[:8]}")
-    tmp.mkdir()
-    try:
+    def exists(p: Path) -> StageError:
+        return StageError(f"{p}: already exists (pass --overwrite to replace it)")
+    with _atomic_dir(final, overwrite, exists) as tmp:
         yield tmp
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    if final.exists():
-        trash = final.with_name(f".{final.name}.old-{uuid.uuid4().hex[:8]}")
-        os.replace(final, trash)
-        os.replace(tmp, final)
-        shutil.rmtree(trash, ignore_errors=True)
-    else:
-        os.replace(tmp, final)

@@ -307,16 +307,21 @@ def ingest_human(name: str, demos: str | None, overwrite: bool, log: Log, start:
     path = Path(demos)
     if not path.is_file():
         raise StageError(f"--demos {demos}: no such file")
-    final = datasets_dir() / name
     cfg = ingest_stage.IngestConfig(source=f"dapg:{path}", name=name, task=TASK)
-    inputs = {"source": path.resolve()}
+    return _ingest(cfg, {"source": path.resolve()}, str(path), overwrite, log, start)
+
+
+def _ingest(cfg: "ingest_stage.IngestConfig", inputs: dict, what: str, overwrite: bool, log: Log,
+            start: Start) -> tuple[Path, bool]:
+    """stages.ingest of `cfg` (always replacing), skipped when its manifest is current."""
+    final = datasets_dir() / cfg.name
     for variant in (cfg, replace(cfg, overwrite=True)):
         if not overwrite and manifest_is_current(final, "ingest", asdict(variant), inputs):
             log(f"ingest: {final} is current, skipped")
             return final, True
     t0 = time.perf_counter()
     folder = ingest_stage.run(replace(cfg, overwrite=True), progress=lambda d, t: _counter(start(d, t)))
-    log(f"ingest: {path} -> {folder} ({time.perf_counter() - t0:.0f} s)")
+    log(f"ingest: {what} -> {folder} ({time.perf_counter() - t0:.0f} s)")
     return folder, False
 
 
@@ -337,18 +342,10 @@ def expert_policy(policies: str | None, task: str) -> Path:
 def ingest_expert(name: str, task: str, policy: Path, b: Budget, overwrite: bool, log: Log,
                   start: Start) -> tuple[Path, bool]:
     """`demos` rollouts of the DAPG expert (with its own exp(log_std) action noise) as dataset `name`."""
-    final = datasets_dir() / name
     cfg = ingest_stage.IngestConfig(source=f"rollout:{task}", name=name, task=task, policy=f"dapg:{policy}",
                                     episodes=b.demos, seed=COLLECT_SEED)
-    inputs = {"policy": policy.resolve()}
-    for variant in (cfg, replace(cfg, overwrite=True)):
-        if not overwrite and manifest_is_current(final, "ingest", asdict(variant), inputs):
-            log(f"ingest: {final} is current, skipped")
-            return final, True
-    t0 = time.perf_counter()
-    folder = ingest_stage.run(replace(cfg, overwrite=True), progress=lambda d, t: _counter(start(d, t)))
-    log(f"ingest: {b.demos} rollouts of {policy.name} -> {folder} ({time.perf_counter() - t0:.0f} s)")
-    return folder, False
+    return _ingest(cfg, {"policy": policy.resolve()}, f"{b.demos} rollouts of {policy.name}", overwrite, log,
+                   start)
 
 
 def _counter(set_done: Callable[[int], None]) -> Callable[[int], None]:

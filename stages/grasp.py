@@ -60,12 +60,10 @@ def grasp_train_config(cfg):
                                action_horizon=GRASP_WINDOW.action_horizon, net="pointnet")
 
 
-# ---- data access (the data side's pipeline/grasp/dataset.py) -------------------------------------
+# ---- data access (pipeline/grasp/dataset.py, imported when a grasp task runs) --------------------
 def _data_module():
-    try:
-        from pipeline.grasp import dataset  # noqa: PLC0415
-    except ImportError as exc:
-        raise StageError(f"grasp evaluation needs pipeline/grasp/dataset.py ({exc})") from None
+    from pipeline.grasp import dataset  # noqa: PLC0415
+
     return dataset
 
 

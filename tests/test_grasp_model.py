@@ -4,9 +4,6 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
-import types
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +17,7 @@ from pipeline.data.steps import Episode, Steps
 from pipeline.grasp.heuristic import GRIPPER_DEPTH
 from pipeline.grasp.model import grasp_normalizer, points_to_obs, poses_to_actions
 from pipeline.grasp.mujoco_test import GraspTester
-from pipeline.grasp.se3 import emd, pose_from_vec, pose_to_vec
+from pipeline.grasp.se3 import emd, pose_to_vec
 from pipeline.nets import PointNetEncoder, build_net
 from tests.cli import invoke
 
@@ -62,13 +59,14 @@ def make_tiny_grasp_dataset(folder: Path, grasps: int = 12, seed: int = 0) -> Pa
     for e, (name, (half, category, split)) in enumerate(BOXES.items()):
         pts = _surface(half, P, rng)
         pts -= pts.mean(0)  # the centred frame
-        tester = GraspTester.box(half, mass=0.1)
+        spec = {"kind": "procedural", "parts": [{"type": "box", "size": list(half), "pos": [0.0, 0.0, 0.0],
+                                                 "quat": [1.0, 0.0, 0.0, 0.0]}]}
+        tester = GraspTester.primitives(spec["parts"], 0.1)
         cand = np.stack([_top_down(y, h) for y, h in zip(rng.uniform(0, np.pi, 3 * grasps),
                                                         rng.uniform(-0.008, 0.008, 3 * grasps))])
         ok = tester.test(cand).success
         good = cand[ok][:grasps]
         assert len(good) == grasps, (name, ok.sum())
-        spec = {"kind": "box", "half_size": list(half), "mass": 0.1}
         (folder / "objects" / f"{name}.json").write_text(json.dumps(spec))
         episodes.append(Episode.build(np.repeat(pts.reshape(1, -1), grasps, 0), pose_to_vec(good),
                                       success=np.ones(grasps, bool), where=name))
@@ -82,62 +80,9 @@ def make_tiny_grasp_dataset(folder: Path, grasps: int = 12, seed: int = 0) -> Pa
     return folder
 
 
-@dataclass
-class _Obj:
-    name: str
-    category: str
-    split: str
-    points: np.ndarray
-    grasps: np.ndarray
-    spec: dict
-    mass: float
-
-
-def _fake_data_module():
-    """Stands in for pipeline/grasp/dataset.py (the data side) on the box specs written above,
-    while that module is absent."""
-    from pipeline.data.dataset import load_meta, load_steps
-
-    def load_grasp_dataset(folder):
-        folder = Path(folder)
-        meta, steps = load_meta(folder), load_steps(folder)
-        out = []
-        for o in meta["grasp"]["objects"]:
-            rows = steps.episode_index == o["episode"]
-            out.append(_Obj(o["name"], o["category"], o["split"],
-                            steps.observation[rows][0].reshape(-1, 3).astype(np.float32),
-                            pose_from_vec(steps.action[rows].astype(np.float64)),
-                            json.loads((folder / o["spec"]).read_text()), o["mass"]))
-        return out
-
-    def tester_for(folder, obj, config=None):
-        return GraspTester.box(obj.spec["half_size"], mass=obj.mass, config=config)
-
-    def make_procedural_dataset(out, num_objects=3, grasps_per_object=8, num_points=P, seed=0):
-        return make_tiny_grasp_dataset(Path(out), grasps=grasps_per_object, seed=seed)
-
-    mod = types.ModuleType("pipeline.grasp.dataset")
-    mod.load_grasp_dataset, mod.tester_for = load_grasp_dataset, tester_for
-    mod.make_procedural_dataset = make_procedural_dataset
-    return mod
-
-
-def _real_data_module():
-    try:
-        import pipeline.grasp.dataset as real
-    except ImportError:
-        return None
-    ok = all(hasattr(real, f) for f in ("load_grasp_dataset", "tester_for", "make_procedural_dataset"))
-    return real if ok else None
-
-
 @pytest.fixture()
-def grasp_data(workdirs, monkeypatch):
-    """The tiny box dataset, read through _fake_data_module (its box specs are this file's)."""
-    fake = _fake_data_module()
-    monkeypatch.setitem(sys.modules, "pipeline.grasp.dataset", fake)
-    import pipeline.grasp as pkg
-    monkeypatch.setattr(pkg, "dataset", fake, raising=False)
+def grasp_data(workdirs):
+    """The tiny box dataset (three procedural boxes, read by pipeline.grasp.dataset)."""
     return make_tiny_grasp_dataset(workdirs[0] / "tiny-grasp")
 
 
@@ -265,10 +210,11 @@ def test_fit_cvae_on_a_grasp_dataset_and_use_it(grasp_data, workdirs):
 
 # --- evaluation ----------------------------------------------------------------------------------------
 def test_scoring_the_dataset_grasps_gives_emd_zero_and_their_labels(grasp_data):
+    from pipeline.grasp.dataset import load_grasp_dataset, tester_for
     from stages import grasp as stage
-    objs = stage._data_module().load_grasp_dataset(grasp_data)
+    objs = load_grasp_dataset(grasp_data)
     for o in objs:
-        tester = stage._data_module().tester_for(grasp_data, o)
+        tester = tester_for(grasp_data, o)
         sc = stage.score(o.grasps[::-1].copy(), o.grasps, tester, seed=0)
         assert sc["emd"] == pytest.approx(0.0, abs=1e-9)
         assert sc["success_rate"] == 1.0 and sc["collided"] == 0.0  # every one was labelled good
@@ -282,9 +228,7 @@ def test_scoring_the_dataset_grasps_gives_emd_zero_and_their_labels(grasp_data):
 
 
 def test_the_data_sides_own_grasps_score_emd_zero_and_pass(tmp_path):
-    real = _real_data_module()
-    if real is None:
-        pytest.skip("pipeline/grasp/dataset.py (the data side) is not there yet")
+    import pipeline.grasp.dataset as real
     from stages import grasp as stage
     folder = real.make_procedural_dataset(tmp_path / "proc", num_objects=3, grasps_per_object=6, num_points=64, seed=1)
     for o in real.load_grasp_dataset(folder):
@@ -355,12 +299,7 @@ def test_bad_grasp_input_exits_2(grasp_data, workdirs):
 
 
 # --- the study end to end ------------------------------------------------------------------------------
-def test_tiny_grasp_study_end_to_end_from_the_cli(workdirs, monkeypatch):
-    if _real_data_module() is None:  # until the data side's module lands: the box dataset above
-        fake = _fake_data_module()
-        monkeypatch.setitem(sys.modules, "pipeline.grasp.dataset", fake)
-        import pipeline.grasp as pkg
-        monkeypatch.setattr(pkg, "dataset", fake, raising=False)
+def test_tiny_grasp_study_end_to_end_from_the_cli(workdirs):
     out = workdirs[1] / "study"
     r = invoke("grasp-study", "--budget", "tiny", "--out", out, "--device", "cpu")
     assert r.exit_code == 0, r.output

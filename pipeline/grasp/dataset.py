@@ -47,7 +47,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import shutil
 import uuid
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -55,6 +54,7 @@ from typing import Callable
 
 import numpy as np
 
+from pipeline.atomic import atomic_dir
 from pipeline.data.dataset import MCAP_FILE, build_meta, load_meta, load_steps, write_dataset
 from pipeline.data.steps import DataError, Episode, Steps, read_json
 from pipeline.grasp import procedural
@@ -383,23 +383,10 @@ def write_acronym_dataset(folder: str | Path, grasp_files: list, mesh_root: str 
 
 def _atomic(out: str | Path, overwrite: bool, fill) -> Path:
     out = Path(out)
-    if out.exists() and not overwrite:
-        raise DataError(f"{out}: already exists (pass overwrite=True to replace it)")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp-{uuid.uuid4().hex[:8]}")
-    tmp.mkdir()
-    try:
+    def exists(p: Path) -> DataError:
+        return DataError(f"{p}: already exists (pass overwrite=True to replace it)")
+    with atomic_dir(out, overwrite, exists) as tmp:
         fill(tmp)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    if out.exists():
-        trash = out.with_name(f".{out.name}.old-{uuid.uuid4().hex[:8]}")
-        os.replace(out, trash)
-        os.replace(tmp, out)
-        shutil.rmtree(trash, ignore_errors=True)
-    else:
-        os.replace(tmp, out)
     return out
 
 

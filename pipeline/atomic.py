@@ -1,0 +1,38 @@
+"""Write a folder all at once: build it under a temporary name beside its final one and
+rename it into place when complete, so an interrupted writer leaves nothing half-written."""
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import uuid
+from pathlib import Path
+from typing import Callable, Iterator
+
+
+@contextlib.contextmanager
+def atomic_dir(final: str | Path, overwrite: bool = False,
+               exists: Callable[[Path], Exception] | None = None) -> Iterator[Path]:
+    """Yield a temporary folder beside `final`; rename it to `final` when the block succeeds.
+
+    On any exception the temporary folder is removed and `final` is untouched. When `final`
+    exists and not `overwrite`, raise `exists(final)` (default FileExistsError) first.
+    """
+    final = Path(final)
+    if final.exists() and not overwrite:
+        raise (exists or (lambda p: FileExistsError(f"{p}: already exists")))(final)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = final.with_name(f".{final.name}.tmp-{uuid.uuid4().hex[:8]}")
+    tmp.mkdir()
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if final.exists():
+        trash = final.with_name(f".{final.name}.old-{uuid.uuid4().hex[:8]}")
+        os.replace(final, trash)
+        os.replace(tmp, final)
+        shutil.rmtree(trash, ignore_errors=True)
+    else:
+        os.replace(tmp, final)
