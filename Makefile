@@ -47,7 +47,7 @@ bench: $(STAMP)
 clean:
 	rm -rf $(VENV) *.egg-info
 
-.PHONY: demo-door paper-door-human paper-adroit-expert
+.PHONY: demo-door paper-door-human paper-adroit-expert paper-grasp
 demo-door: demo
 
 # The paper's Table I setting: the 25 DAPG human door demos; BRIDGeR (CVAE, heuristic,
@@ -65,3 +65,10 @@ paper-door-human: $(STAMP)
 POLICIES ?= ../shared/data/adroit/dapg_policies
 paper-adroit-expert: $(STAMP)
 	$(BRIDGER) demo --setting adroit-expert --policies $(POLICIES) --budget $(BUDGET) --out runs/paper-adroit-expert-$(BUDGET)
+
+# The 6-DoF grasp study (Tables II, VI, VII): procedural objects labelled by the MuJoCo grasp
+# test -> PointNet CVAE -> BRIDGeR (CVAE, heuristic, Gaussian; Power3, Linear), DDIM and
+# residual -> success and EMD at each K -> report. GRASP_BUDGET=default | tiny.
+GRASP_BUDGET ?= default
+paper-grasp: $(STAMP)
+	$(BRIDGER) grasp-study --budget $(GRASP_BUDGET) --out runs/paper-grasp-$(GRASP_BUDGET)
