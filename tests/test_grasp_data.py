@@ -214,6 +214,8 @@ def test_mcap_shows_points_and_grasp_poses_in_rerun(tiny, tmp_path):
     proc = subprocess.run([str(RERUN), "mcap", "convert", str(tiny / "episodes.mcap"), "-o", str(rrd)],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
+    check = subprocess.run([str(RERUN), "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=120)
+    assert check.returncode == 0, check.stdout + check.stderr   # every column deserialises
     cols: dict[str, dict] = {}
     for chunk in RrdReader(str(rrd)).stream().to_chunks():
         batch = chunk.to_record_batch()
@@ -234,6 +236,7 @@ def test_mcap_shows_points_and_grasp_poses_in_rerun(tiny, tmp_path):
     np.testing.assert_allclose(np.array(poses[0]), objs[0].grasps[:, :3, 3], atol=1e-6)
     assert len(cols["/grasp/gripper"]["Transform3D:translation"]) == n_steps
     assert {"/observation", "/action", "/step", "/episode"} <= set(cols)  # standard channels kept
+    assert cols["/grasp/cloud"]["InstancePoses3D:translations"][0] == [[0.0, 0.0, 0.0]]  # the cloud's pose
 
 
 def test_cli_procedural_end_to_end_and_bad_input(workdirs):

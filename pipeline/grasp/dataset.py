@@ -513,6 +513,7 @@ def add_foxglove_channels(path: str | Path, steps: Steps) -> None:
         pc = classes["PointCloud"]()
         stamp(pc, t)
         pc.frame_id = "object"
+        pc.pose.position.SetInParent()  # present (at the origin): an absent one converts to a null translation
         pc.pose.orientation.w = 1.0
         pc.point_stride = 12
         for k, axis in enumerate("xyz"):
