@@ -129,7 +129,7 @@ def _rerun_binary() -> str:
 
 @app.command()
 def view(target: str = typer.Argument(..., help="dataset name, run name or folder, or a path to an .mcap or .rrd")) -> None:
-    """Open a dataset, a run's recording (rollouts.rrd, toy.rrd) or an .mcap/.rrd in the Rerun viewer; without a display, print the command."""
+    """Open a dataset, a run's recording (rollouts.rrd, toy.rrd, grasps.rrd) or an .mcap/.rrd in the Rerun viewer; without a display, print the command."""
     path = datasets_stage.view_target(target)
     cmd = [_rerun_binary(), str(path)]
     if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):

@@ -57,7 +57,7 @@ def verify(name: str) -> list[str]:
 def view_target(target: str) -> Path:
     """The file `bridger view TARGET` opens: an .mcap/.rrd path; a run or output folder (a
     path, or a name under BRIDGER_RUNS) holding a Rerun recording (its rollouts.rrd or
-    toy.rrd, else the first .rrd below it); or a dataset's MCAP."""
+    toy.rrd or grasps.rrd, else the first .rrd below it); or a dataset's MCAP."""
     path = Path(target)
     if path.suffix in (".mcap", ".rrd"):
         if not path.is_file():
@@ -65,7 +65,8 @@ def view_target(target: str) -> Path:
         return path
     for folder in (path, runs_dir() / target):
         if folder.is_dir() and not (folder / MCAP_FILE).is_file():
-            recordings = [folder / n for n in ("rollouts.rrd", "toy.rrd", "eval/rollouts.rrd")]
+            recordings = [folder / n for n in ("rollouts.rrd", "toy.rrd", "grasps.rrd", "eval/rollouts.rrd",
+                                               "eval/grasps.rrd")]
             found = [r for r in recordings if r.is_file()] or sorted(folder.rglob("*.rrd"))
             if found:
                 return found[0]
