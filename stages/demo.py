@@ -449,7 +449,8 @@ def _eval_candidates(ecfg: evaluate_stage.EvalConfig) -> list[Path]:
     if ecfg.out:
         p = Path(ecfg.out)
         return [p if (p.is_absolute() or len(p.parts) > 1) else runs_dir() / p]
-    return [runs_dir() / ecfg.target / "eval"]
+    folder = evaluate_stage._run_folder(ecfg.target)   # as the evaluate stage resolves it
+    return [(folder or runs_dir() / ecfg.target) / "eval"]
 
 
 def _manifest_created(folder: Path) -> str | None:

@@ -64,8 +64,13 @@ def _expected(eval_folders: list[Path]) -> dict[tuple[str, int], float]:
 
 
 @pytest.mark.slow
-def test_tiny_demo_end_to_end_then_skipped(workdirs):
+@pytest.mark.parametrize("relative", [False, True], ids=["absolute-dirs", "relative-dirs"])
+def test_tiny_demo_end_to_end_then_skipped(workdirs, monkeypatch, relative):
     _, runs = workdirs
+    if relative:  # the default: BRIDGER_RUNS=runs, BRIDGER_DATASETS=datasets, relative to the cwd
+        monkeypatch.chdir(runs.parent)
+        monkeypatch.setenv("BRIDGER_RUNS", "runs")
+        monkeypatch.setenv("BRIDGER_DATASETS", "datasets")
     app = load_commands()
     runner = CliRunner()
     out = runs / "demo"
