@@ -45,6 +45,13 @@ def runs_dir() -> Path:
     return Path(os.environ.get("BRIDGER_RUNS", "runs"))
 
 
+def out_path(out: str | Path) -> Path:
+    """An --out value: a bare name is a folder under BRIDGER_RUNS; a path (absolute, or with a
+    folder in it) is taken as it is."""
+    p = Path(out)
+    return p if (p.is_absolute() or len(p.parts) > 1) else runs_dir() / p
+
+
 def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:

@@ -54,8 +54,8 @@ from stages import fit_source as fit_stage
 from stages import ingest as ingest_stage
 from stages import report as report_stage
 from stages import train as train_stage
-from stages.common import (StageError, atomic_dir, datasets_dir, make_manifest, manifest_is_current, runs_dir,
-                           write_json)
+from stages.common import (StageError, atomic_dir, datasets_dir, make_manifest, manifest_is_current, out_path,
+                           runs_dir, write_json)
 
 TASK = "adroit-door"
 SETTINGS = ("door-scripted", "door-human", "adroit-expert")
@@ -447,8 +447,7 @@ def _created(ecfg: evaluate_stage.EvalConfig) -> str | None:
 
 def _eval_candidates(ecfg: evaluate_stage.EvalConfig) -> list[Path]:
     if ecfg.out:
-        p = Path(ecfg.out)
-        return [p if (p.is_absolute() or len(p.parts) > 1) else runs_dir() / p]
+        return [out_path(ecfg.out)]
     folder = evaluate_stage._run_folder(ecfg.target)   # as the evaluate stage resolves it
     return [(folder or runs_dir() / ecfg.target) / "eval"]
 

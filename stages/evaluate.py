@@ -37,8 +37,8 @@ from pipeline.data.normalize import MinMax, Normalizer
 from pipeline.envs.registry import TASKS, get_task
 from pipeline.rollout import (EpisodeResult, Window, episode_key, policy_chunk_fn, rollout, source_chunk_fn,
                               window_from_dict)
-from stages.common import (StageError, source_code_inputs, atomic_dir, datasets_dir, make_manifest, manifest_is_current, runs_dir,
-                           write_json)
+from stages.common import (StageError, atomic_dir, datasets_dir, make_manifest, manifest_is_current, out_path,
+                           runs_dir, source_code_inputs, write_json)
 
 COLUMNS = ("task", "method", "source", "interpolant", "steps", "seed", "episode", "success", "subtasks",
            "return", "length", "roughness", "time_per_chunk_ms")
@@ -305,8 +305,7 @@ def _slug(ref: str) -> str:
 
 def out_folder(cfg: EvalConfig, target: Target) -> Path:
     if cfg.out:
-        p = Path(cfg.out)
-        return p if (p.is_absolute() or len(p.parts) > 1) else runs_dir() / p
+        return out_path(cfg.out)
     if target.kind == "run":
         return target.run_dir / "eval"
     return runs_dir() / f"eval-{_slug(target.source_ref)}"

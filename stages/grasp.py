@@ -40,8 +40,8 @@ import torch
 from pipeline.grasp.model import GRASP_TASK, GRASP_WINDOW, actions_to_poses, grasp_normalizer, points_to_obs
 from pipeline.grasp.se3 import emd
 from pipeline.training import seed_for
-from stages.common import (StageError, atomic_dir, datasets_dir, make_manifest, manifest_is_current, runs_dir,
-                           write_json)
+from stages.common import (StageError, atomic_dir, datasets_dir, make_manifest, manifest_is_current, out_path,
+                           runs_dir, write_json)
 
 SPLITS = ("train", "test", "unseen")
 COLUMNS = ("task", "method", "source", "interpolant", "steps", "seed", "object", "category", "split",
@@ -210,8 +210,7 @@ def _slug(ref: str) -> str:
 
 def out_folder(cfg, target: GraspTarget) -> Path:
     if cfg.out:
-        p = Path(cfg.out)
-        return p if (p.is_absolute() or len(p.parts) > 1) else runs_dir() / p
+        return out_path(cfg.out)
     if target.kind == "run":
         return target.run_dir / "eval"
     return runs_dir() / f"eval-grasp-{_slug(target.source_ref)}-{target.dataset.name}"
