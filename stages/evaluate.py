@@ -364,27 +364,21 @@ def run(cfg: EvalConfig, progress: Callable[[EpisodeResult, int, int, int], None
     from stages import grasp  # noqa: PLC0415
 
     if grasp.wants_grasp(cfg):
-        return _with_threads(cfg, lambda: grasp.evaluate(
+        return _with_threads(cfg, lambda _device: grasp.evaluate(
             cfg, None if progress is None else lambda d, t, r: progress(None, d, t, r)))
     check_config(cfg)
-    device = pick_device(cfg.device)
-    # One intra-op thread on CPU: the batches are small, and on a loaded machine OpenMP's
-    # barriers make a 2-thread LayerNorm of a (3, 32) tensor take ~17 ms instead of ~7 us.
-    threads = cfg.torch_threads or (1 if device.type == "cpu" else torch.get_num_threads())
-    previous = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
-        return _run(cfg, device, progress, t_start)
-    finally:
-        torch.set_num_threads(previous)
+    return _with_threads(cfg, lambda device: _run(cfg, device, progress, t_start))
 
 
 def _with_threads(cfg: EvalConfig, fn):
+    """fn(device) with torch's intra-op threads at cfg.torch_threads, by default one on CPU:
+    the batches are small, and on a loaded machine OpenMP's barriers make a 2-thread
+    LayerNorm of a (3, 32) tensor take ~17 ms instead of ~7 us."""
     device = pick_device(cfg.device)
     previous = torch.get_num_threads()
     torch.set_num_threads(cfg.torch_threads or (1 if device.type == "cpu" else previous))
     try:
-        return fn()
+        return fn(device)
     finally:
         torch.set_num_threads(previous)
 
@@ -392,7 +386,8 @@ def _with_threads(cfg: EvalConfig, fn):
 def _run(cfg: EvalConfig, device: torch.device, progress, t_start: float) -> Path:
     target = resolve(cfg, device)
     final = out_folder(cfg, target)
-    resolved = {**{k: v for k, v in asdict(cfg).items() if k not in ("overwrite", "grasps", "splits")}, "steps": list(target.steps),
+    ignored = ("overwrite", "grasps", "splits")   # grasps/splits: task grasp only (stages/grasp.py)
+    resolved = {**{k: v for k, v in asdict(cfg).items() if k not in ignored}, "steps": list(target.steps),
                 "device": str(device), "window": asdict(target.window), "method": target.method,
                 "source": target.source_ref}
     if final.exists() and not cfg.overwrite and manifest_is_current(final, "evaluate", resolved, target.inputs):

@@ -56,8 +56,8 @@ from pipeline.sources.base import Source, SourceContext, make_source
 from pipeline.sources.cvae import WEIGHTS_FILE as CVAE_WEIGHTS
 from pipeline.sources.degrade import split_ref
 from pipeline.training import BatchOrder, TrainConfig, Trainer, seed_for
-from stages.common import (StageError, source_code_inputs, atomic_dir, make_manifest, manifest_is_current, runs_dir,
-                           sha256_file, write_json)
+from stages.common import (StageError, atomic_dir, make_manifest, manifest_is_current, runs_dir, sha256_file,
+                           source_code_inputs, write_json)
 from stages.datasets import dataset_folder
 
 NETS = ("unet", "mlp", "pointnet")  # pointnet: grasp datasets (PointNet encoder + MLP)
