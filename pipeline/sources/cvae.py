@@ -134,25 +134,28 @@ class Cvae(nn.Module):
         return obs.flatten(1)
 
     def encode(self, action: Tensor, obs: Tensor) -> tuple[Tensor, Tensor]:
-        h = self.encoder(torch.cat([action.flatten(1), self.features(obs)], 1))  # (B, 2Z)
+        return self._encode(action, self.features(obs))
+
+    def decode(self, z: Tensor, obs: Tensor) -> Tensor:
+        return self._decode(z, self.features(obs))
+
+    def _encode(self, action: Tensor, feats: Tensor) -> tuple[Tensor, Tensor]:
+        h = self.encoder(torch.cat([action.flatten(1), feats], 1))  # (B, 2Z)
         mu, logvar = h.chunk(2, dim=1)
         return mu, logvar.clamp(-10.0, 10.0)
 
-    def decode(self, z: Tensor, obs: Tensor) -> Tensor:
-        out = self.decoder(torch.cat([z, self.features(obs)], 1))  # (B, H*A)
+    def _decode(self, z: Tensor, feats: Tensor) -> Tensor:
+        out = self.decoder(torch.cat([z, feats], 1))  # (B, H*A)
         return out.view(-1, self.cfg.pred_horizon, self.cfg.action_dim)
 
     def loss(self, action: Tensor, obs: Tensor, beta: float,
              generator: torch.Generator | None = None) -> tuple[Tensor, dict[str, float]]:
         """Negative ELBO per action element; parts: recon (MSE), kl (nats per chunk)."""
         feats = self.features(obs)                  # once for the encoder and the decoder
-        h = self.encoder(torch.cat([action.flatten(1), feats], 1))
-        mu, logvar = h.chunk(2, dim=1)
-        logvar = logvar.clamp(-10.0, 10.0)
+        mu, logvar = self._encode(action, feats)
         eps = torch.randn(mu.shape, device=mu.device, dtype=mu.dtype, generator=generator)
         z = mu + torch.exp(0.5 * logvar) * eps
-        decoded = self.decoder(torch.cat([z, feats], 1)).view(-1, self.cfg.pred_horizon, self.cfg.action_dim)
-        recon = F.mse_loss(decoded, action)
+        recon = F.mse_loss(self._decode(z, feats), action)
         kl = 0.5 * (mu.pow(2) + logvar.exp() - 1.0 - logvar).sum(1).mean()
         loss = recon + beta * kl / self.cfg.action_flat
         return loss, {"recon": float(recon.detach()), "kl": float(kl.detach())}
