@@ -28,6 +28,8 @@ def evaluate(
     task: Optional[str] = typer.Option(None, help="registered task, e.g. adroit-door, or grasp (with --dataset "
                                                   "for a bare grasp source) (default: the run's)"),
     steps: str = typer.Option("1,2,5,10", help="diffusion steps K, comma-separated (a bare source: K = 0)"),
+    sampler: Optional[str] = typer.Option(None, help="a BRIDGeR run: ode | sde | heun | published, instead of "
+                                                     "the sampler it was trained with"),
     episodes: int = typer.Option(10, help="episodes per seed"),
     seeds: str = typer.Option("0,1,2", help="evaluation seeds; episode e of seed s resets with s*10000+e"),
     envs: int = typer.Option(10, "--envs", help="environments stepped together (one network forward serves all)"),
@@ -51,7 +53,8 @@ def evaluate(
     On a grasp run (or --task grasp --dataset D): N grasps per object, MuJoCo-tested, with EMD."""
     from stages import evaluate as stage  # noqa: PLC0415
 
-    cfg = stage.EvalConfig(target=target, task=task, steps=_ints(steps, "--steps"), episodes=episodes,
+    cfg = stage.EvalConfig(target=target, task=task, steps=_ints(steps, "--steps"), sampler=sampler,
+                           episodes=episodes,
                            seeds=_ints(seeds, "--seeds"), envs=envs, rerun=rerun, rerun_episodes=rerun_episodes,
                            camera_every=camera_every, dataset=dataset, out=out, device=device,
                            obs_horizon=obs_horizon, pred_horizon=pred_horizon, action_horizon=action_horizon,

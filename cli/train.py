@@ -62,8 +62,14 @@ def train(
     power: int = typer.Option(3, help="m of the power interpolant"),
     gamma_scale: float = typer.Option(0.03, help="d in γ(t) = d·sqrt(2t(1−t))"),
     eps_scale: float = typer.Option(1.0, help="c in ε(t) = c·(1−t) (the SDE sampler's diffusion)"),
-    velocity: str = typer.Option("decomposed", help="bridger: decomposed (v, s) | standard (b, s)"),
-    sampler: str = typer.Option("ode", help="bridger: sde | ode | heun (recorded for evaluation; ode is far better at small K, see README)"),
+    velocity: str = typer.Option("decomposed", help="bridger: decomposed (v) | standard (b) | endpoints (a0, a1) | "
+                                                    "target (a1; needs the score)"),
+    score: Optional[bool] = typer.Option(None, "--score/--no-score",
+                                         help="bridger: train the score head ŝ [default: where the sampler needs it: "
+                                              "sde, published, --velocity target]"),
+    sampler: str = typer.Option("ode", help="bridger: ode | sde | heun | published (recorded for evaluation; ode is far better at small K, see README)"),
+    prediction: str = typer.Option(train_stage.TrainRunConfig.prediction,
+                                   help="ddim: what the network predicts: sample (x0) | epsilon | v"),
     net: str = typer.Option("unet", help="unet | mlp (a grasp dataset always trains the pointnet net, "
                                          "window 1/1/1; --hidden/--depth size its MLP)"),
     down_dims: str = typer.Option("256,512,1024", help="U-Net widths per level, comma list"),
@@ -94,7 +100,8 @@ def train(
     normalizer.json, train.parquet and manifest.json under $BRIDGER_RUNS/NAME."""
     cfg = train_stage.TrainRunConfig(
         dataset=dataset, method=method, source=source, interpolant=interpolant, power=power,
-        gamma_scale=gamma_scale, eps_scale=eps_scale, velocity=velocity, sampler=sampler, net=net,
+        gamma_scale=gamma_scale, eps_scale=eps_scale, velocity=velocity, score=score, sampler=sampler,
+        prediction=prediction, net=net,
         down_dims=_dims(down_dims), hidden=hidden, depth=depth, steps=steps, batch_size=batch_size,
         lr=lr, weight_decay=weight_decay, warmup_steps=warmup_steps, grad_accum=grad_accum,
         obs_horizon=obs_horizon, pred_horizon=pred_horizon, action_horizon=action_horizon,

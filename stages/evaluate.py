@@ -24,7 +24,7 @@ from __future__ import annotations
 import json
 import re
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -32,6 +32,7 @@ import numpy as np
 import polars as pl
 import torch
 
+from pipeline.bridge.policy import Policy
 from pipeline.checkpoint import CheckpointError, load_run
 from pipeline.data.normalize import MinMax, Normalizer
 from pipeline.envs.registry import TASKS, get_task
@@ -50,6 +51,7 @@ class EvalConfig:
     target: str                                   # run folder / name, or a source ref
     task: str | None = None                       # default: the run's task
     steps: tuple[int, ...] = (1, 2, 5, 10)
+    sampler: str | None = None                    # a BRIDGeR run: override its trained sampler
     episodes: int = 10
     seeds: tuple[int, ...] = (0, 1, 2)
     envs: int = 10                                # environments stepped together
@@ -273,6 +275,14 @@ def _resolve_run(cfg: EvalConfig, folder: Path, device: torch.device) -> Target:
         raise StageError(f"{folder / 'config.json'}: 'window' is missing or invalid ({exc})") from None
     policy = loaded.policy
     method = policy.cfg.method
+    if cfg.sampler is not None and cfg.sampler != policy.cfg.sampler:
+        if method != "bridger":
+            raise StageError(f"--sampler {cfg.sampler}: only a BRIDGeR run has a sampler to choose; "
+                             f"{folder} is a {method} run")
+        try:
+            policy = Policy(replace(policy.cfg, sampler=cfg.sampler), policy.net)
+        except ValueError as exc:
+            raise StageError(f"--sampler {cfg.sampler}: {folder}: {exc}") from None
     _check_steps(method, cfg.steps, policy)
     ctx = SourceContext(task.name, task.obs_dim, task.action_dim, window.obs_horizon, window.pred_horizon,
                         loaded.normalizer, runs_dir())
@@ -385,6 +395,9 @@ def _with_threads(cfg: EvalConfig, fn):
 
 def _run(cfg: EvalConfig, device: torch.device, progress, t_start: float) -> Path:
     target = resolve(cfg, device)
+    if cfg.sampler is not None and target.kind == "source":
+        raise StageError(f"--sampler {cfg.sampler}: a bare source ({cfg.target}) has no sampler; "
+                         f"--sampler chooses a BRIDGeR run's")
     final = out_folder(cfg, target)
     ignored = ("overwrite", "grasps", "splits")   # grasps/splits: task grasp only (stages/grasp.py)
     resolved = {**{k: v for k, v in asdict(cfg).items() if k not in ignored}, "steps": list(target.steps),

@@ -41,9 +41,10 @@ from typing import Callable
 import polars as pl
 import torch
 
+from pipeline.bridge.ddim import PREDICTIONS, DDIMConfig
 from pipeline.bridge.losses import VELOCITIES
 from pipeline.bridge.policy import POLICY_METHODS, Policy, PolicyConfig
-from pipeline.bridge.samplers import METHODS as SAMPLERS
+from pipeline.bridge.policy import SAMPLERS, SCORE_SAMPLERS
 from pipeline.bridge.schedules import INTERPOLANTS, Interpolant
 from pipeline.checkpoint import CheckpointError, load_train_state, save_run, save_train_state
 from pipeline.data.dataset import TABLE_FILE, load_meta
@@ -82,6 +83,8 @@ class TrainRunConfig:
     eps_scale: float = 1.0
     velocity: str = "decomposed"
     sampler: str = "ode"
+    score: bool | None = None                     # bridger: train the score head (None: where the sampler needs it)
+    prediction: str = DDIMConfig().prediction     # ddim: epsilon | sample | v
     net: str = "unet"
     down_dims: tuple[int, ...] = (256, 512, 1024)
     hidden: int = 256
@@ -200,12 +203,24 @@ def _policy_config(cfg: TrainRunConfig) -> PolicyConfig:
     _choice("--interpolant", cfg.interpolant, INTERPOLANTS)
     _choice("--velocity", cfg.velocity, tuple(VELOCITIES))
     _choice("--sampler", cfg.sampler, SAMPLERS)
+    _choice("--prediction", cfg.prediction, PREDICTIONS)
     try:
         interp = Interpolant(kind=cfg.interpolant, power=cfg.power, gamma_scale=cfg.gamma_scale,
                              eps_scale=cfg.eps_scale)
     except ValueError as exc:
         raise StageError(f"--gamma-scale/--eps-scale: {exc}") from None
-    return PolicyConfig(method=cfg.method, interpolant=interp, velocity=cfg.velocity, sampler=cfg.sampler)
+    score = cfg.score if cfg.score is not None else default_score(cfg.sampler, cfg.velocity)
+    try:
+        return PolicyConfig(method=cfg.method, interpolant=interp, velocity=cfg.velocity, score=score,
+                            sampler=cfg.sampler, ddim=DDIMConfig(prediction=cfg.prediction))
+    except ValueError as exc:
+        raise StageError(f"--sampler {cfg.sampler} --velocity {cfg.velocity}: {exc}") from None
+
+
+def default_score(sampler: str, velocity: str) -> bool:
+    """Whether a BRIDGeR run trains the score head unless told: where its sampler's drift needs
+    it (sde, published) and where the velocity is recovered through it (target)."""
+    return sampler in SCORE_SAMPLERS or velocity == "target"
 
 
 def _train_config(cfg: TrainRunConfig, dist: Dist) -> TrainConfig:
@@ -325,6 +340,8 @@ def default_name(cfg: TrainRunConfig, dataset_name: str) -> str:
     parts = [dataset_name, cfg.method]
     if cfg.method == "bridger" and cfg.velocity != "decomposed":
         parts.append(cfg.velocity)
+    if cfg.method == "ddim" and cfg.prediction != DDIMConfig().prediction:
+        parts.append(cfg.prediction)
     if cfg.method != "ddim":
         parts.append((cfg.source or "gaussian").partition(":")[0])
     return "-".join(parts + [f"s{cfg.seed}"])

@@ -1,5 +1,5 @@
 """The math of BRIDGeR against closed forms: schedules, loss targets, samplers with exact
-fields on a Gaussian-to-Gaussian bridge, the published sampler's bias, and DDIM."""
+fields on a Gaussian-to-Gaussian bridge, and the published sampler's bias (DDIM: tests/test_ddim.py)."""
 from __future__ import annotations
 
 import math
@@ -7,9 +7,8 @@ import math
 import pytest
 import torch
 
-from pipeline.bridge import ddim
 from pipeline.bridge.losses import targets
-from pipeline.bridge.samplers import sample
+from pipeline.bridge.samplers import jump_sample, published_sde, sample
 from pipeline.bridge.schedules import Interpolant
 from tests.gaussian_bridge import GaussianBridge
 
@@ -113,19 +112,13 @@ def test_ode_with_exact_fields_converges_with_order_1_euler_2_heun(interp, veloc
 
 @pytest.mark.parametrize("interp", [Interpolant("linear", gamma_scale=0.3, eps_scale=1.0),
                                     Interpolant("power", gamma_scale=0.3, eps_scale=1.0)], ids=lambda i: i.kind)
-def test_sde_with_exact_fields_reaches_the_target_and_published_sampler_does_not(interp):
+def test_sde_with_exact_fields_reaches_the_target(interp):
     """Euler–Maruyama with noise sqrt(2εΔt)ξ reaches N(μ1, σ1²) with weak error shrinking
-    as K grows; the published step (noise ∝ Δt, ε on γγ̇s) stays biased however large K."""
+    as K grows."""
     g = GaussianBridge(interp, mu0=-1.0, sd0=0.5, mu1=2.0, sd1=0.8)
-    n = 400_000
-    def run(K, published):
-        gen = torch.Generator().manual_seed(K)
-        a0 = g.mu0 + g.sd0 * torch.randn(n, 1, 1, generator=gen)
-        out = sample(g.fields(), a0, interp, K, "sde", gen, published=published)
-        return out.mean().item(), out.std().item()
     errs = []
     for K in (5, 20, 80):
-        m, sd = run(K, False)
+        m, sd = _sde_moments(g, lambda a0, gen: sample(g.fields(), a0, interp, K, "sde", gen), K)
         errs.append(abs(m - g.mu1) + abs(sd - g.sd1))
     assert errs[2] < 0.06, errs
     # weak order 1: the error about quarters each time K is multiplied by 4; the last
@@ -136,8 +129,40 @@ def test_sde_with_exact_fields_reaches_the_target_and_published_sampler_does_not
         assert errs[2] < errs[1] / 3, errs
     else:
         assert errs[2] < 0.01, errs
-    m, sd = run(80, True)
-    assert abs(sd - g.sd1) > 0.25, f"published sampler unexpectedly unbiased: sd={sd:.3f}"
+
+
+def _sde_moments(g, run, seed, n=400_000):
+    gen = torch.Generator().manual_seed(seed)
+    out = run(g.mu0 + g.sd0 * torch.randn(n, 1, 1, generator=gen), gen)
+    return out.mean().item(), out.std().item()
+
+
+def _raw_heads(g):
+    """What our network outputs for the exact fields: v and ŝ = γ·s (target −ξ)."""
+    return lambda a, t: {"v": g.v(t, a), "s": g.interp.gamma(t) * g.s(t, a)}
+
+
+def test_published_sampler_is_biased_at_large_d_and_near_the_ode_at_small_d():
+    """The published code's step (samplers.published_sde: fields at t_{k+1}, score d²·s, noise
+    d·Δt·sqrt(2ε)) with exact fields. At d = 1 its spread converges to about half the target's
+    (its noise vanishes with Δt while its extra score drift does not), where Euler–Maruyama gets
+    there. At d = 0.03 its effective diffusion c·d²(1 − t) is tiny and it converges to the
+    target like the ODE, but slowly: evaluating the field at the step's end undershoots, on the
+    power-3 bridge badly (mean 0.06 of 2.0 at K = 5)."""
+    wide = GaussianBridge(Interpolant("linear", gamma_scale=1.0), mu0=-1.0, sd0=0.5, mu1=2.0, sd1=0.8)
+    for K in (80, 320):
+        m, sd = _sde_moments(wide, lambda a0, gen: published_sde(_raw_heads(wide), a0, wide.interp, K, gen), K)
+        assert abs(sd - wide.sd1) > 0.35 and abs(m - wide.mu1) < 0.03, (K, m, sd)
+    m, sd = _sde_moments(wide, lambda a0, gen: sample(wide.fields(), a0, wide.interp, 320, "sde", gen), 1)
+    assert abs(sd - wide.sd1) < 0.01, sd
+
+    narrow = GaussianBridge(Interpolant("power", gamma_scale=0.03), mu0=-1.0, sd0=0.5, mu1=2.0, sd1=0.8)
+    pub = lambda K: _sde_moments(narrow, lambda a0, gen: published_sde(_raw_heads(narrow), a0, narrow.interp,
+                                                                       K, gen), K, n=100_000)
+    m, sd = pub(320)
+    assert abs(m - narrow.mu1) < 0.05 and abs(sd - narrow.sd1) < 0.02, (m, sd)
+    m, _ = pub(5)
+    assert m < 0.5, m
 
 
 def test_sampler_callback_sees_every_step_and_rejects_bad_k():
@@ -157,53 +182,43 @@ def test_sampler_callback_sees_every_step_and_rejects_bad_k():
         sample(g.fields(), a0, interp, 3, "rk4")
 
 
-# DDIM -------------------------------------------------------------------------------------
-
-def _exact_eps(mu, sd, cfg):
-    abar = ddim.alphas_cumprod(cfg.train_steps)
-    def eps_fn(x, t):
-        ab = abar[t]
-        return (1 - ab).sqrt() * (x - ab.sqrt() * mu) / (ab * sd ** 2 + 1 - ab)
-    return eps_fn
+def _jump_moments(g, K, heads=None):
+    a0 = torch.tensor([[[g.mu0 - g.sd0]], [[g.mu0 + g.sd0]]])
+    return _two_point_moments(jump_sample(heads or _raw_heads(g), a0, g.interp, K))
 
 
-def test_cosine_schedule_and_timesteps():
-    abar = ddim.alphas_cumprod(100)
-    assert abar.shape == (100,) and bool((abar[1:] < abar[:-1]).all())
-    betas = 1 - abar / torch.cat([torch.ones(1, dtype=abar.dtype), abar[:-1]])
-    assert float(betas.max()) <= 0.999 + 1e-12
-    assert float(abar[0]) == pytest.approx(math.cos((0.01 + 0.008) / 1.008 * math.pi / 2) ** 2
-                                           / math.cos(0.008 / 1.008 * math.pi / 2) ** 2, rel=1e-9)
-    assert ddim.ddim_timesteps(1) == [99] and ddim.ddim_timesteps(5) == [99, 79, 59, 39, 19]
-    assert ddim.ddim_timesteps(5, spacing="leading") == [80, 60, 40, 20, 0]
-    assert ddim.ddim_timesteps(100) == list(range(99, -1, -1))
-    with pytest.raises(ValueError):
-        ddim.ddim_timesteps(101)
-    with pytest.raises(ValueError):
-        ddim.ddim_timesteps(0)
-
-
-def test_ddim_one_step_is_tweedie_and_many_steps_reach_the_target():
-    """With the exact ε of a Gaussian target, one DDIM step from x_T lands on the posterior
-    mean E[x0 | x_T] (closed form); with K → 100 steps the output distribution is N(μ, σ²)."""
-    mu, sd = 0.3, 0.2
-    cfg = ddim.DDIMConfig(clip_sample=False)
-    eps_fn = _exact_eps(mu, sd, cfg)
-    x_T = torch.tensor([[[-1.0]], [[1.0]]])  # two points: the map is affine
-    ab = ddim.alphas_cumprod(100)[99]
-    want = mu + ab.sqrt() * sd ** 2 / (ab * sd ** 2 + 1 - ab) * (x_T - ab.sqrt() * mu)
-    torch.testing.assert_close(ddim.ddim_sample(eps_fn, x_T, cfg, 1), want)
+@pytest.mark.parametrize("interp", INTERPS, ids=lambda i: f"{i.kind}{i.power}-d{i.gamma_scale}")
+def test_jump_sampler_keeps_the_mean_and_converges_with_order_1(interp):
+    """The interpolant's DDIM update with exact fields: the mean of ρ_t is kept exactly at any
+    K (Euler's first power-3 step overshoots it: K = 1 sends the mean to 3μ1 − 2μ0), and the
+    spread converges to σ1 at first order (from below: like DDIM, holding the conditional
+    expectations fixed over a step under-disperses)."""
+    g = GaussianBridge(interp, mu0=-1.0, sd0=0.5, mu1=2.0, sd1=0.8)
     errs = []
-    for K in (5, 20, 100):
-        out = ddim.ddim_sample(eps_fn, x_T, cfg, K)
-        # x_T ~ N(0, 1) at ᾱ_T ≈ 0, so the image of {−1, 1} has the output's mean and sd
-        m, s = _two_point_moments(out)
-        errs.append(abs(m - mu) + abs(s - sd))
-    assert errs[0] > errs[1] > errs[2] and errs[2] < 0.01, errs
+    for K in (10, 20, 40, 80, 160):
+        m, sd = _jump_moments(g, K)
+        assert m == pytest.approx(g.mu1, abs=1e-9), (K, m)
+        errs.append(abs(sd - g.sd1))
+    rates = [math.log2(errs[i] / errs[i + 1]) for i in range(len(errs) - 1)]
+    # the observed order climbs towards 1 from below (0.64 -> 0.82 on power-2, d = 1)
+    assert errs[-1] < 0.05 and all(0.6 < r < 1.3 for r in rates), (errs, rates)
+    m1, _ = _jump_moments(g, 1)
+    assert m1 == pytest.approx(g.mu1, abs=1e-9)
+    if interp.kind == "power":
+        a0 = torch.tensor([[[g.mu0 - g.sd0]], [[g.mu0 + g.sd0]]])
+        euler, _ = _two_point_moments(sample(g.fields(), a0, interp, 1, "ode"))
+        assert euler == pytest.approx(interp.power * g.mu1 - (interp.power - 1) * g.mu0, abs=1e-6)
 
 
-def test_ddim_clipping_keeps_samples_in_range():
-    cfg = ddim.DDIMConfig(clip_sample=True)
-    eps_fn = _exact_eps(0.9, 0.5, cfg)
-    out = ddim.ddim_sample(eps_fn, torch.randn(1000, 1, 1, generator=torch.Generator().manual_seed(0)), cfg, 3)
-    assert float(out.abs().max()) <= 1.0 + 1e-9
+def test_jump_sampler_reads_the_target_from_any_head():
+    """A model that predicts â1 directly ("target"/"endpoints") and one that predicts v give
+    the same jump when both are exact: â1 solved from v equals E[a1 | a_t]."""
+    interp = Interpolant("power", power=3, gamma_scale=0.3)
+    g = GaussianBridge(interp, mu0=-1.0, sd0=0.5, mu1=2.0, sd1=0.8)
+
+    def a1_heads(a, t):
+        # E[a1 | a_t] of the Gaussian bridge: μ1 + β σ1² / S_t · (a − m_t)
+        m, S = g.moments(t)
+        return {"a1": g.mu1 + interp.beta(t) * g.sd1 ** 2 / S * (a - m), "s": interp.gamma(t) * g.s(t, a)}
+    for K in (1, 3, 10):
+        torch.testing.assert_close(torch.tensor(_jump_moments(g, K, a1_heads)), torch.tensor(_jump_moments(g, K)))

@@ -20,9 +20,10 @@ def _gaussian_batches(n, gen):
     return a1, None, a0
 
 
-def _policy(method="bridger", velocity="decomposed", seed=0, **interp):
+def _policy(method="bridger", velocity="decomposed", seed=0, sampler="sde", score=True, **interp):
     torch.manual_seed(seed)
-    cfg = PolicyConfig(method=method, velocity=velocity, interpolant=Interpolant(**interp))
+    cfg = PolicyConfig(method=method, velocity=velocity, interpolant=Interpolant(**interp), sampler=sampler,
+                       score=score)
     net = build_net("mlp", action_dim=1, horizon=1, cond_dim=0, hidden=64, depth=2, heads=cfg.heads)
     return Policy(cfg, net)
 
@@ -63,9 +64,14 @@ def test_trained_mlp_recovers_closed_form_fields(velocity):
     assert abs(out.mean().item() - MU1) < 0.05 and abs(out.std().item() - SD1) < 0.04
 
 
-@pytest.mark.parametrize("method", ["bridger", "ddim", "residual"])
+@pytest.mark.parametrize("method", ["bridger:sde", "bridger:jump", "bridger:heun", "bridger:jump:target",
+                                    "bridger:jump:endpoints", "ddim", "residual"])
 def test_every_method_trains_and_samples_through_policy(method):
-    policy = _policy(method=method)
+    """(Euler's ODE on the power interpolant overshoots at K = 10 even with exact fields, see
+    test_bridge_math.py, so it is tried on the linear one below.)"""
+    parts = method.split(":")
+    method, sampler, velocity = parts[0], (parts[1:2] or ["sde"])[0], (parts[2:3] or ["decomposed"])[0]
+    policy = _policy(method=method, sampler=sampler, velocity=velocity, score=sampler == "sde")
     def batches(n, gen):
         a1, cond, a0 = _gaussian_batches(n, gen)
         return a1, cond, (None if method == "ddim" else a0)
@@ -76,6 +82,16 @@ def test_every_method_trains_and_samples_through_policy(method):
     seen = []
     out = policy.sample(None, start, steps=10, generator=gen, net=res.ema_net, callback=lambda k, t, a: seen.append(k))
     assert seen == (list(range(2)) if method == "residual" else list(range(11)))
+    assert abs(out.mean().item() - MU1) < 0.1
+
+
+@pytest.mark.parametrize("velocity", ["decomposed", "endpoints", "target"])
+def test_ode_without_score_head_on_the_linear_interpolant(velocity):
+    policy = _policy(sampler="ode", velocity=velocity, score=False, kind="linear")
+    assert policy.cfg.heads == {"decomposed": ("v",), "endpoints": ("a0", "a1"), "target": ("a1",)}[velocity]
+    res = train(policy, _gaussian_batches, TrainConfig(steps=300, batch_size=256, lr=3e-3, warmup_steps=10))
+    gen = torch.Generator().manual_seed(0)
+    out = policy.sample(None, MU0 + SD0 * torch.randn(2000, 1, 1, generator=gen), steps=10, net=res.ema_net)
     assert abs(out.mean().item() - MU1) < 0.1
 
 
@@ -95,6 +111,10 @@ def test_policy_refuses_bad_options():
         PolicyConfig(velocity="fancy")
     with pytest.raises(ValueError, match="sampler"):
         PolicyConfig(sampler="rk45")
+    with pytest.raises(ValueError, match="needs the score"):
+        PolicyConfig(sampler="sde", score=False)
+    with pytest.raises(ValueError, match="jump"):
+        PolicyConfig(sampler="jump", velocity="standard")
     with pytest.raises(ValueError, match="source actions"):
         _policy().loss(torch.zeros(2, 1, 1), None, None)
     with pytest.raises(ValueError, match="K must be >= 1"):

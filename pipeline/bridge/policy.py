@@ -17,33 +17,42 @@ from torch import Tensor
 
 from pipeline.bridge import ddim, residual
 from pipeline.bridge.losses import bridger_loss, heads_for
-from pipeline.bridge.samplers import METHODS, StepCallback, net_fields, sample
+from pipeline.bridge.samplers import METHODS, StepCallback, jump_sample, net_fields, net_heads, published_sde, sample
 from pipeline.bridge.schedules import Interpolant
 
 POLICY_METHODS = ("bridger", "ddim", "residual")
+# jump: the DDIM update for the interpolant (samplers.jump_sample); published: the published
+# code's SDE, emulated (samplers.published_sde)
+SAMPLERS = ("jump", *METHODS, "published")
+SCORE_SAMPLERS = ("sde", "published")  # the samplers whose drift needs the score head
 
 
 @dataclass(frozen=True)
 class PolicyConfig:
     method: str = "bridger"
     interpolant: Interpolant = field(default_factory=Interpolant)
-    velocity: str = "decomposed"      # bridger: "decomposed" (v, s) or "standard" (b, s)
-    sampler: str = "sde"              # bridger: "sde" | "ode" | "heun"
-    published_sampler: bool = False   # bridger: reproduce the published code's SDE step
+    velocity: str = "decomposed"      # bridger: "decomposed" (v) | "standard" (b) | "endpoints" (a0, a1) | "target" (a1)
+    score: bool = True                # bridger: train the score head ŝ (the SDE needs it; see losses.py)
+    sampler: str = "ode"              # bridger: "jump" | "ode" | "sde" | "heun" | "published"
     ddim: ddim.DDIMConfig = field(default_factory=ddim.DDIMConfig)
 
     def __post_init__(self) -> None:
         if self.method not in POLICY_METHODS:
             raise ValueError(f"method: unknown {self.method!r}; expected one of {POLICY_METHODS}")
-        if self.sampler not in METHODS:
-            raise ValueError(f"sampler: unknown {self.sampler!r}; expected one of {METHODS}")
-        heads_for(self.velocity)
+        if self.sampler not in SAMPLERS:
+            raise ValueError(f"sampler: unknown {self.sampler!r}; expected one of {SAMPLERS}")
+        heads_for(self.velocity, self.score)
+        if self.method == "bridger" and not self.score and self.sampler in SCORE_SAMPLERS:
+            raise ValueError(f"sampler {self.sampler}: its drift needs the score, and this model has no score "
+                             f"head (trained with score=False, for the ODE)")
+        if self.method == "bridger" and self.sampler == "jump" and self.velocity == "standard":
+            raise ValueError("sampler jump: needs v or â1 heads; a velocity 'standard' (b) model has neither")
 
     @property
     def heads(self) -> tuple[str, ...]:
         if self.method == "bridger":
-            return heads_for(self.velocity)
-        return ("eps",) if self.method == "ddim" else ("residual",)
+            return heads_for(self.velocity, self.score)
+        return (self.ddim.head,) if self.method == "ddim" else ("residual",)
 
     @property
     def uses_source(self) -> bool:
@@ -55,8 +64,10 @@ class PolicyConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "PolicyConfig":
         d = dict(d)
+        if d.pop("published_sampler", False):    # runs written before "published" was a sampler
+            d["sampler"] = "published"
         d["interpolant"] = Interpolant(**d.get("interpolant", {}))
-        d["ddim"] = ddim.DDIMConfig(**d.get("ddim", {}))
+        d["ddim"] = ddim.DDIMConfig.from_dict(d.get("ddim", {}))
         return cls(**d)
 
 
@@ -73,7 +84,7 @@ class Policy:
             raise ValueError(f"{c.method}: the loss needs source actions a0")
         if c.method == "residual":
             return residual.residual_loss(self.net, a0, a1, cond)
-        return bridger_loss(self.net, c.interpolant, a0, a1, cond, c.velocity, generator)
+        return bridger_loss(self.net, c.interpolant, a0, a1, cond, c.velocity, generator, c.score)
 
     @torch.no_grad()
     def sample(self, cond: Tensor | None, a0: Tensor, steps: int,
@@ -84,8 +95,12 @@ class Policy:
         noise: one for the batch, or one per row (see samplers.randn_like_rows)."""
         c, net = self.cfg, net or self.net
         if c.method == "ddim":
-            return ddim.ddim_sample(ddim.net_eps(net, cond), a0, c.ddim, steps, callback)
+            return ddim.ddim_sample(ddim.net_prediction(net, c.ddim, cond), a0, c.ddim, steps, callback)
         if c.method == "residual":
             return residual.residual_sample(net, a0, cond, callback)
-        return sample(net_fields(net, c.interpolant, cond), a0, c.interpolant, steps, c.sampler,
-                      generator, callback, c.published_sampler)
+        if c.sampler == "jump":
+            return jump_sample(net_heads(net, cond), a0, c.interpolant, steps, callback)
+        if c.sampler == "published":
+            return published_sde(net_heads(net, cond), a0, c.interpolant, steps, generator, callback)
+        return sample(net_fields(net, c.interpolant, cond, c.velocity), a0, c.interpolant, steps, c.sampler,
+                      generator, callback)
