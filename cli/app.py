@@ -4,16 +4,42 @@ Each module under `cli/` adds its commands to `app`; `main` imports them all.
 """
 from __future__ import annotations
 
+import functools
 import importlib
 import importlib.util
 import os
+import sys
 
 import typer
 
 os.environ.setdefault("RERUN_ANALYTICS", "false")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-app = typer.Typer(
+class App(typer.Typer):
+    """typer.Typer whose commands turn a StageError (bad input, named file or option) into
+    "Error: ..." on stderr and exit code 2, with no traceback. (The error type is our own:
+    typer vendors click, so a click exception class from the click package would not be the
+    one typer catches.)"""
+
+    def command(self, *args, **kwargs):
+        register = super().command(*args, **kwargs)
+
+        def decorator(fn):
+            @functools.wraps(fn)
+            def run(*a, **kw):
+                from stages.common import StageError  # noqa: PLC0415
+
+                try:
+                    return fn(*a, **kw)
+                except StageError as exc:
+                    print(f"Error: {exc}", file=sys.stderr)
+                    raise typer.Exit(exc.exit_code) from None
+            register(run)
+            return fn
+        return decorator
+
+
+app = App(
     name="bridger",
     help="BRIDGeR: refine a source policy into the expert's with stochastic interpolants.",
     no_args_is_help=True,

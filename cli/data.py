@@ -15,12 +15,12 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from cli.app import app
+from cli.app import App, app
 from stages import datasets as datasets_stage
 from stages import ingest as ingest_stage
 
 console = Console()
-datasets_app = typer.Typer(help="List, inspect and verify datasets under $BRIDGER_DATASETS.",
+datasets_app = App(help="List, inspect and verify datasets under $BRIDGER_DATASETS.",
                            invoke_without_command=True, no_args_is_help=False)
 app.add_typer(datasets_app, name="datasets")
 

@@ -6,10 +6,10 @@ from typing import List, Optional
 import typer
 from rich.console import Console
 
-from cli.app import app
+from cli.app import App, app
 
 console = Console(soft_wrap=True)
-grasp_app = typer.Typer(help="Build grasp datasets: one episode per object, one step per good grasp "
+grasp_app = App(help="Build grasp datasets: one episode per object, one step per good grasp "
                              "(observation = point cloud, action = grasp pose 6-vector).",
                         no_args_is_help=True)
 app.add_typer(grasp_app, name="grasp-data")

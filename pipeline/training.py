@@ -55,6 +55,15 @@ class TrainConfig:
         return asdict(self)
 
 
+class NonFiniteLoss(ValueError):
+    """Training diverged: the loss of `step` was not finite (NaN or ±inf), or the weights were."""
+
+    def __init__(self, step: int, loss: float, what: str = "the loss"):
+        super().__init__(f"{what} became non-finite at step {step} (loss {loss}); lower --lr, check the data "
+                         f"and the source, or resume from the last checkpoint")
+        self.step, self.loss = step, loss
+
+
 @dataclass
 class TrainResult:
     net: torch.nn.Module
@@ -124,6 +133,10 @@ class Trainer:
         self.opt = torch.optim.AdamW(self.net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         self.ema = EMA(self.net) if cfg.ema else None
         self.step = 0
+        # the first step whose loss was not finite, and that loss, kept on the device so that
+        # the check costs no synchronisation until `check_finite` reads it
+        self._bad_step: torch.Tensor | None = None
+        self._bad_loss: torch.Tensor | None = None
         self.net.train()
 
     @property
@@ -154,6 +167,7 @@ class Trainer:
             total = loss.detach() if total is None else total + loss.detach()
             for k, v in parts.items():
                 parts_sum[k] = parts_sum.get(k, 0.0) + v
+        self._note_finite(total)
         if self.cfg.grad_clip:
             torch.nn.utils.clip_grad_norm_(self.net.parameters(), self.cfg.grad_clip)
         self.opt.step()
@@ -161,6 +175,26 @@ class Trainer:
             self.ema.update(self.net)
         self.step += 1
         return {"loss": total / n_micro, **{k: v / n_micro for k, v in parts_sum.items()}, "lr": lr}
+
+    def _note_finite(self, loss: torch.Tensor) -> None:
+        bad = ~torch.isfinite(loss)
+        if self._bad_step is None:
+            self._bad_step = torch.full((), -1, dtype=torch.int64, device=loss.device)
+            self._bad_loss = torch.zeros((), dtype=loss.dtype, device=loss.device)
+        first = bad & (self._bad_step < 0)
+        self._bad_step = torch.where(first, torch.full_like(self._bad_step, self.step), self._bad_step)
+        self._bad_loss = torch.where(first, loss, self._bad_loss)
+
+    def check_finite(self, weights: bool = False) -> None:
+        """Raise NonFiniteLoss if any step so far had a non-finite loss (one scalar read from
+        the device), and with `weights` if any weight of the network or its EMA is not finite."""
+        if self._bad_step is not None and int(self._bad_step) >= 0:
+            raise NonFiniteLoss(int(self._bad_step), float(self._bad_loss))
+        if weights:
+            nets = [self.net] + ([self.ema.model] if self.ema is not None else [])
+            ok = torch.stack([torch.isfinite(p).all() for n in nets for p in n.parameters()])
+            if not bool(ok.all()):
+                raise NonFiniteLoss(self.step - 1, float("nan"), "a weight")
 
     # ---- checkpoint state: tensors + JSON, no pickles -------------------------------------------
     def state(self) -> tuple[dict[str, torch.Tensor], dict]:
@@ -214,9 +248,11 @@ def train(policy: Policy, batch_fn: BatchFn, cfg: TrainConfig,
         micro = (batch_fn(cfg.batch_size // cfg.grad_accum, gen) + (gen,) for _ in range(cfg.grad_accum))
         out = trainer.train_step(micro, cfg.grad_accum)
         if step % cfg.log_every == 0 or step == cfg.steps - 1:
+            trainer.check_finite()
             row = {"step": step, **{k: float(v) for k, v in out.items()}}
             history.append(row)
             if on_log is not None:
                 on_log(step, row)
+    trainer.check_finite(weights=True)
     net.eval()
     return TrainResult(net=net, ema_net=trainer.ema_net, history=history)

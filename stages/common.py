@@ -22,19 +22,19 @@ from typing import Any, Iterator
 
 from pipeline.atomic import atomic_dir as _atomic_dir
 
-try:
-    import click
-except ImportError:  # typer >= 0.29 vendors click as typer._click and no longer installs it
-    from typer import _click as click
 
-
-class StageError(click.ClickException):
-    """A user-facing error: bad input or options. The CLI prints it and exits with code 2.
+class StageError(Exception):
+    """A user-facing error: bad input or options. The CLI (cli/app.py) prints it and exits
+    with code 2, without a traceback.
 
     It names the file or option and says what was wrong.
     """
 
     exit_code = 2
+
+    @property
+    def message(self) -> str:
+        return str(self)
 
 
 def datasets_dir() -> Path:

@@ -43,8 +43,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from pipeline import viz
 from pipeline.bridge.ddim import DDIMConfig
-from pipeline.bridge.policy import Policy, PolicyConfig
-from pipeline.bridge.samplers import METHODS as SAMPLERS
+from pipeline.bridge.policy import SAMPLERS, SCORE_SAMPLERS, Policy, PolicyConfig
 from pipeline.bridge.schedules import INTERPOLANTS, Interpolant
 from pipeline.metrics import emd, spearman
 from pipeline.nets import build_net
@@ -81,6 +80,7 @@ class ToyConfig:
     n_samples: int = PRESETS["quick"]["n_samples"]
     ddim: bool = True
     sampler: str = "ode"
+    score: bool | None = None    # train BRIDGeR's score head (None: where the sampler needs it)
     fig_steps: int = 10          # K of the runs drawn in Figs. 3, 5, 6 (nearest K in `steps`)
     hidden: int = 128
     depth: int = 3
@@ -233,7 +233,8 @@ def _policy_config(cfg: ToyConfig, spec: ModelSpec) -> PolicyConfig:
     if spec.method == "ddim":
         return PolicyConfig(method="ddim")
     interp = Interpolant(kind=spec.interpolant, power=3, gamma_scale=spec.gamma_scale, eps_scale=cfg.eps_scale)
-    return PolicyConfig(method="bridger", interpolant=interp, velocity="decomposed", sampler=cfg.sampler)
+    score = cfg.score if cfg.score is not None else cfg.sampler in SCORE_SAMPLERS
+    return PolicyConfig(method="bridger", interpolant=interp, velocity="decomposed", sampler=cfg.sampler, score=score)
 
 
 def train_and_evaluate(cfg: ToyConfig, spec: ModelSpec, reference: torch.Tensor, on_log=None) -> ModelResult:

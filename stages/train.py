@@ -56,7 +56,7 @@ from pipeline.nets import build_net, count_params
 from pipeline.sources.base import Source, SourceContext, make_source
 from pipeline.sources.cvae import WEIGHTS_FILE as CVAE_WEIGHTS
 from pipeline.sources.degrade import split_ref
-from pipeline.training import BatchOrder, TrainConfig, Trainer, seed_for
+from pipeline.training import BatchOrder, NonFiniteLoss, TrainConfig, Trainer, seed_for
 from stages.common import (StageError, atomic_dir, make_manifest, manifest_is_current, runs_dir, sha256_file,
                            source_code_inputs, write_json)
 from stages.datasets import dataset_folder
@@ -496,11 +496,14 @@ def _run(plan: Plan, progress: Progress | None) -> TrainOutcome:
     for step in range(trainer.step, tcfg.steps):
         out = trainer.train_step(micro_batches(step), tcfg.grad_accum)
         row = None
+        done = step + 1
+        checkpoint = dist.main and done % cfg.checkpoint_every == 0 and done < tcfg.steps
+        if step % tcfg.log_every == 0 or step == tcfg.steps - 1 or checkpoint:
+            _check_finite(trainer, checkpoint or step == tcfg.steps - 1, dist, device)
         if step % tcfg.log_every == 0 or step == tcfg.steps - 1:
             row = _log_row(step, out, dist, device, wall_before + time.perf_counter() - t_start)
             history.append(row)
-        done = step + 1
-        if dist.main and done % cfg.checkpoint_every == 0 and done < tcfg.steps:
+        if checkpoint:
             _checkpoint(plan.partial, trainer, plan.identity, history, wall_before + time.perf_counter() - t_start)
         if progress is not None:
             progress(done, tcfg.steps, row)
@@ -513,6 +516,24 @@ def _run(plan: Plan, progress: Progress | None) -> TrainOutcome:
                    "samples_per_s": (tcfg.steps - first_step) * tcfg.batch_size / max(loop_s, 1e-9)}
         _write_run(plan, policy, trainer, history, figures, wall_before + time.perf_counter() - t_start)
     return TrainOutcome(plan.final, policy, trainer.ema_net, data, source, history)
+
+
+def _check_finite(trainer: Trainer, weights: bool, dist: Dist, device: torch.device) -> None:
+    """Stop a diverged run before it logs, checkpoints or saves anything non-finite: the last
+    good checkpoint stays for --resume, and no finished run is written. Under torchrun every
+    process stops together (one all-reduce of the flag)."""
+    error = None
+    try:
+        trainer.check_finite(weights)
+    except NonFiniteLoss as exc:
+        error = exc
+    if dist.world > 1:
+        flag = torch.tensor([0 if error is None else 1], device=device)
+        torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
+        if int(flag.item()) and error is None:
+            error = NonFiniteLoss(trainer.step - 1, float("nan"), "another process's loss")
+    if error is not None:
+        raise StageError(f"training stopped: {error}")
 
 
 def _write_run(plan: Plan, policy: Policy, trainer: Trainer, history: list[dict], figures: dict,
