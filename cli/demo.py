@@ -9,6 +9,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from cli.app import app
+from pipeline.bridge import defaults
 
 console = Console(soft_wrap=True)  # paths stay whole on one line
 
@@ -41,7 +42,10 @@ def demo(
                                                       "(door-v0.pickle, hammer-v0.pickle, ...)"),
     tasks: str = typer.Option("adroit-door,adroit-hammer,adroit-pen,adroit-relocate",
                               help="adroit-expert: comma-separated tasks"),
-    sampler: str = typer.Option("ode", help="BRIDGeR's sampler: ode (default) | sde | heun"),
+    sampler: str = typer.Option(defaults.SAMPLER, help="BRIDGeR's sampler: jump | ode | sde | heun | published"),
+    velocity: str = typer.Option(defaults.VELOCITY, help="what BRIDGeR's network predicts: target | decomposed | "
+                                                              "standard | endpoints"),
+    prediction: str = typer.Option(defaults.PREDICTION, help="what DDIM's network predicts: sample | epsilon | v"),
     gamma_scale: float = typer.Option(0.03, help="d in γ(t) = d·sqrt(2t(1−t))"),
     eps_scale: float = typer.Option(1.0, help="c in ε(t) = c·(1−t) (the SDE's diffusion; unused by the ODE)"),
     device: str = typer.Option("auto", help="auto | cpu | cuda | cuda:N"),
@@ -55,7 +59,7 @@ def demo(
     from stages import demo as stage  # noqa: PLC0415
 
     cfg = stage.DemoConfig(out=out, budget=budget, setting=setting, demos=demos, policies=policies,
-                           tasks=tuple(t.strip() for t in tasks.split(",") if t.strip()), sampler=sampler,
+                           tasks=tuple(t.strip() for t in tasks.split(",") if t.strip()), sampler=sampler, velocity=velocity, prediction=prediction,
                            gamma_scale=gamma_scale, eps_scale=eps_scale, device=device, threads=threads,
                            overwrite=overwrite)
     with _progress() as (start, bar_console):

@@ -7,6 +7,7 @@ import typer
 from rich.console import Console
 
 from cli.app import app
+from pipeline.bridge import defaults
 
 console = Console(soft_wrap=True)
 
@@ -17,7 +18,7 @@ def grasp_study(
     out: Optional[str] = typer.Option(None, "--out", help="output folder [default: $BRIDGER_RUNS/grasp-study[-BUDGET]]"),
     gamma_scale: float = typer.Option(0.3, help="d in γ(t) = d·sqrt(2t(1−t)) (the paper's grasp setting: 0.3)"),
     eps_scale: float = typer.Option(1.0, help="c in ε(t) = c·(1−t)"),
-    sampler: str = typer.Option("ode", help="BRIDGeR's sampler: ode | sde | heun"),
+    sampler: str = typer.Option(defaults.SAMPLER, help="BRIDGeR's sampler: jump | ode | sde | heun | published"),
     device: str = typer.Option("auto", help="auto | cpu | cuda | cuda:N"),
     threads: int = typer.Option(1, help="torch CPU threads for fitting and training"),
     seed: int = typer.Option(0, help="seed of the dataset, the CVAE and every model"),

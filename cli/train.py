@@ -62,12 +62,15 @@ def train(
     power: int = typer.Option(3, help="m of the power interpolant"),
     gamma_scale: float = typer.Option(0.03, help="d in γ(t) = d·sqrt(2t(1−t))"),
     eps_scale: float = typer.Option(1.0, help="c in ε(t) = c·(1−t) (the SDE sampler's diffusion)"),
-    velocity: str = typer.Option("decomposed", help="bridger: decomposed (v) | standard (b) | endpoints (a0, a1) | "
-                                                    "target (a1; needs the score)"),
+    velocity: str = typer.Option(train_stage.TrainRunConfig.velocity,
+                                 help="bridger: what the network predicts: target (a1) | decomposed (v) | "
+                                      "standard (b) | endpoints (a0, a1)"),
     score: Optional[bool] = typer.Option(None, "--score/--no-score",
-                                         help="bridger: train the score head ŝ [default: where the sampler needs it: "
-                                              "sde, published, --velocity target]"),
-    sampler: str = typer.Option("ode", help="bridger: ode | sde | heun | published (recorded for evaluation; ode is far better at small K, see README)"),
+                                         help="bridger: train the score head ŝ [default: where the sampler needs it "
+                                              "(sde, published) or --gamma-scale >= 0.1]"),
+    sampler: str = typer.Option(train_stage.TrainRunConfig.sampler,
+                                help="bridger: jump | ode | sde | heun | published (recorded for evaluation; "
+                                     "`bridger evaluate --sampler` overrides it; see README)"),
     prediction: str = typer.Option(train_stage.TrainRunConfig.prediction,
                                    help="ddim: what the network predicts: sample (x0) | epsilon | v"),
     net: str = typer.Option("unet", help="unet | mlp (a grasp dataset always trains the pointnet net, "

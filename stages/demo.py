@@ -49,6 +49,8 @@ from typing import Callable
 import numpy as np
 import polars as pl
 
+from pipeline.bridge.ddim import DDIMConfig
+from pipeline.bridge.policy import PolicyConfig
 from stages import evaluate as evaluate_stage
 from stages import fit_source as fit_stage
 from stages import ingest as ingest_stage
@@ -173,7 +175,9 @@ class DemoConfig:
     demos: str | None = None                # door-human: the DAPG demonstrations pickle
     policies: str | None = None             # adroit-expert: folder of the DAPG policies (door-v0.pickle, ...)
     tasks: tuple[str, ...] = EXPERT_TASKS   # adroit-expert: which of them
-    sampler: str = "ode"                    # BRIDGeR's sampler (sde | ode | heun)
+    sampler: str = PolicyConfig.sampler     # BRIDGeR's sampler (jump | ode | sde | heun | published)
+    velocity: str = PolicyConfig.velocity   # what BRIDGeR's network predicts (target | decomposed | ...)
+    prediction: str = DDIMConfig().prediction   # what DDIM's network predicts (sample | epsilon | v)
     gamma_scale: float = 0.03
     eps_scale: float = 1.0
     device: str = "auto"
@@ -378,7 +382,8 @@ def train_config(m: Model, dataset: str, cvae_run: str, name: str, b: Budget, cf
     source = None if m.source is None else (f"cvae:{cvae_run}" if m.source == "cvae" else m.source)
     return train_stage.TrainRunConfig(
         dataset=dataset, method=m.method, source=source, interpolant=m.interpolant, power=3,
-        gamma_scale=cfg.gamma_scale, eps_scale=cfg.eps_scale, sampler=cfg.sampler, net=b.net,
+        gamma_scale=cfg.gamma_scale, eps_scale=cfg.eps_scale, sampler=cfg.sampler, velocity=cfg.velocity,
+        prediction=cfg.prediction, net=b.net,
         down_dims=b.down_dims, hidden=b.hidden, depth=b.depth, obs_horizon=b.obs_horizon,
         pred_horizon=b.pred_horizon, action_horizon=b.action_horizon, steps=b.train_steps,
         batch_size=b.batch_size, lr=b.lr,
@@ -714,8 +719,9 @@ def _facts(cfg: DemoConfig, b: Budget, metas: dict[str, tuple[dict, Path, dict]]
         f"peak lr {b.lr:g} ({b.warmup_steps} warm-up steps, cosine decay); window obs {b.obs_horizon} / "
         f"predict {b.pred_horizon} / execute {b.action_horizon} (models and bare sources alike).",
         f"BRIDGeR: power-3 interpolant (and linear where listed), γ scale d = {cfg.gamma_scale}, ε scale "
-        f"c = {cfg.eps_scale} (unused by the ODE), sampler {cfg.sampler} (the probability-flow ODE by default: "
-        f"on the 2D study it is far better than the SDE at K ≤ 5); DDIM: the same network, deterministic DDIM.",
+        f"c = {cfg.eps_scale} (used by the SDE only), network predicting {cfg.velocity!r}, sampler {cfg.sampler} "
+        f"(README: what each measured); DDIM: the same network predicting {cfg.prediction!r}, deterministic DDIM "
+        f"with trailing timesteps.",
         f"Evaluation: K ∈ {{{', '.join(map(str, b.steps))}}}, seeds {', '.join(map(str, b.seeds))} × "
         f"{b.episodes} episodes each (episode e of seed s resets with s·10000 + e, the same initial states for "
         f"every method); bare sources at K = 0.",

@@ -29,6 +29,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable
 
+from pipeline.bridge import defaults
 from stages.common import StageError, runs_dir, write_json
 
 Log = Callable[[str], None]
@@ -88,7 +89,7 @@ class GraspStudyConfig:
     out: str | None = None            # default $BRIDGER_RUNS/grasp-study[-BUDGET]
     gamma_scale: float = 0.3          # the paper's grasp setting (Table: d = 0.3, c = 1)
     eps_scale: float = 1.0
-    sampler: str = "ode"
+    sampler: str = defaults.SAMPLER
     device: str = "auto"
     threads: int = 1
     seed: int = 0

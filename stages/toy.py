@@ -43,7 +43,8 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from pipeline import viz
 from pipeline.bridge.ddim import DDIMConfig
-from pipeline.bridge.policy import SAMPLERS, SCORE_SAMPLERS, Policy, PolicyConfig
+from pipeline.bridge.losses import VELOCITIES
+from pipeline.bridge.policy import SAMPLERS, Policy, PolicyConfig
 from pipeline.bridge.schedules import INTERPOLANTS, Interpolant
 from pipeline.metrics import emd, spearman
 from pipeline.nets import build_net
@@ -79,8 +80,9 @@ class ToyConfig:
     train_steps: int = PRESETS["quick"]["train_steps"]
     n_samples: int = PRESETS["quick"]["n_samples"]
     ddim: bool = True
-    sampler: str = "ode"
-    score: bool | None = None    # train BRIDGeR's score head (None: where the sampler needs it)
+    sampler: str = PolicyConfig.sampler
+    velocity: str = PolicyConfig.velocity
+    score: bool | None = None    # train BRIDGeR's score head (None: policy.default_score)
     fig_steps: int = 10          # K of the runs drawn in Figs. 3, 5, 6 (nearest K in `steps`)
     hidden: int = 128
     depth: int = 3
@@ -127,6 +129,9 @@ def validate(cfg: ToyConfig) -> list[str]:
     check_names("--interpolants", cfg.interpolants, INTERPOLANTS)
     if cfg.sampler not in SAMPLERS:
         raise _bad("--sampler", cfg.sampler, ", ".join(SAMPLERS))
+    if cfg.velocity not in VELOCITIES or (cfg.velocity == "standard" and cfg.sampler == "jump"):
+        raise _bad("--velocity", cfg.velocity, ", ".join(v for v in VELOCITIES
+                                                         if v != "standard" or cfg.sampler != "jump"))
     if not cfg.gamma_scales:
         raise _bad("--gamma-scales", "", "a comma list of numbers d > 0")
     for d in cfg.gamma_scales:
@@ -233,8 +238,8 @@ def _policy_config(cfg: ToyConfig, spec: ModelSpec) -> PolicyConfig:
     if spec.method == "ddim":
         return PolicyConfig(method="ddim")
     interp = Interpolant(kind=spec.interpolant, power=3, gamma_scale=spec.gamma_scale, eps_scale=cfg.eps_scale)
-    score = cfg.score if cfg.score is not None else cfg.sampler in SCORE_SAMPLERS
-    return PolicyConfig(method="bridger", interpolant=interp, velocity="decomposed", sampler=cfg.sampler, score=score)
+    return PolicyConfig(method="bridger", interpolant=interp, velocity=cfg.velocity, sampler=cfg.sampler,
+                        score=cfg.score)
 
 
 def train_and_evaluate(cfg: ToyConfig, spec: ModelSpec, reference: torch.Tensor, on_log=None) -> ModelResult:

@@ -44,7 +44,7 @@ import torch
 from pipeline.bridge.ddim import PREDICTIONS, DDIMConfig
 from pipeline.bridge.losses import VELOCITIES
 from pipeline.bridge.policy import POLICY_METHODS, Policy, PolicyConfig
-from pipeline.bridge.policy import SAMPLERS, SCORE_SAMPLERS
+from pipeline.bridge.policy import SAMPLERS
 from pipeline.bridge.schedules import INTERPOLANTS, Interpolant
 from pipeline.checkpoint import CheckpointError, load_train_state, save_run, save_train_state
 from pipeline.data.dataset import TABLE_FILE, load_meta
@@ -81,9 +81,9 @@ class TrainRunConfig:
     power: int = 3
     gamma_scale: float = 0.03
     eps_scale: float = 1.0
-    velocity: str = "decomposed"
-    sampler: str = "ode"
-    score: bool | None = None                     # bridger: train the score head (None: where the sampler needs it)
+    velocity: str = PolicyConfig.velocity
+    sampler: str = PolicyConfig.sampler
+    score: bool | None = None                     # bridger: train the score head (None: policy.default_score)
     prediction: str = DDIMConfig().prediction     # ddim: epsilon | sample | v
     net: str = "unet"
     down_dims: tuple[int, ...] = (256, 512, 1024)
@@ -209,18 +209,11 @@ def _policy_config(cfg: TrainRunConfig) -> PolicyConfig:
                              eps_scale=cfg.eps_scale)
     except ValueError as exc:
         raise StageError(f"--gamma-scale/--eps-scale: {exc}") from None
-    score = cfg.score if cfg.score is not None else default_score(cfg.sampler, cfg.velocity)
     try:
-        return PolicyConfig(method=cfg.method, interpolant=interp, velocity=cfg.velocity, score=score,
+        return PolicyConfig(method=cfg.method, interpolant=interp, velocity=cfg.velocity, score=cfg.score,
                             sampler=cfg.sampler, ddim=DDIMConfig(prediction=cfg.prediction))
     except ValueError as exc:
         raise StageError(f"--sampler {cfg.sampler} --velocity {cfg.velocity}: {exc}") from None
-
-
-def default_score(sampler: str, velocity: str) -> bool:
-    """Whether a BRIDGeR run trains the score head unless told: where its sampler's drift needs
-    it (sde, published) and where the velocity is recovered through it (target)."""
-    return sampler in SCORE_SAMPLERS or velocity == "target"
 
 
 def _train_config(cfg: TrainRunConfig, dist: Dist) -> TrainConfig:
@@ -338,7 +331,7 @@ def source_inputs(ref: str, source: Source | None) -> dict[str, Path]:
 
 def default_name(cfg: TrainRunConfig, dataset_name: str) -> str:
     parts = [dataset_name, cfg.method]
-    if cfg.method == "bridger" and cfg.velocity != "decomposed":
+    if cfg.method == "bridger" and cfg.velocity != PolicyConfig.velocity:
         parts.append(cfg.velocity)
     if cfg.method == "ddim" and cfg.prediction != DDIMConfig().prediction:
         parts.append(cfg.prediction)

@@ -154,6 +154,24 @@ def _entities(rrd: Path) -> set[str]:
     return {chunk.entity_path for chunk in RrdReader(str(rrd)).stream().to_chunks()}
 
 
+def test_evaluate_sampler_overrides_the_trained_one(workdirs):
+    """`--sampler` picks the sampler at evaluation: the manifest records it, a different one
+    gives a different output folder config, and one the run cannot use (the SDE without a score
+    head) fails with exit 2 naming the reason."""
+    tiny_run(workdirs[1] / "tiny", sampler="jump")   # target velocity, d = 0.03: no score head
+    common = ("--steps", "2", "--episodes", 1, "--seeds", "0", "--envs", 1)
+    result = invoke("evaluate", "tiny", *common, "--sampler", "ode", "--out", "e-ode")
+    assert result.exit_code == 0, result.output
+    manifest = json.loads((workdirs[1] / "e-ode" / "manifest.json").read_text())
+    assert manifest["config"]["sampler"] == "ode"
+    result = invoke("evaluate", "tiny", *common, "--sampler", "sde", "--out", "e-sde")
+    assert result.exit_code == 2 and said(result, "needs the score"), result.output
+    assert not (workdirs[1] / "e-sde").exists()
+    result = invoke("evaluate", "heuristic", "--task", "adroit-door", *common, "--sampler", "ode")
+    assert result.exit_code == 2 and said(result, "a bare source"), result.output
+    assert "--sampler" in invoke("evaluate", "--help").output
+
+
 @pytest.mark.slow
 def test_cli_evaluates_a_tiny_run_end_to_end(workdirs):
     run = tiny_run(workdirs[1] / "tiny", sampler="sde")

@@ -80,10 +80,15 @@ def assert_bitwise_equal(a: dict, b: dict) -> None:
 
 # ---- every method ---------------------------------------------------------------------------------
 METHODS = {
-    "bridger-decomposed": (["--method", "bridger", "--velocity", "decomposed"], ["loss_v", "loss_s"]),
-    "bridger-standard": (["--method", "bridger", "--velocity", "standard", "--interpolant", "linear"],
-                         ["loss_b", "loss_s"]),
-    "ddim": (["--method", "ddim"], ["loss_eps"]),
+    "bridger": (["--method", "bridger"], ["loss_a1"]),     # the defaults: target, jump sampler, d = 0.03: no score
+    "bridger-decomposed": (["--method", "bridger", "--velocity", "decomposed", "--score"], ["loss_v", "loss_s"]),
+    "bridger-standard": (["--method", "bridger", "--velocity", "standard", "--interpolant", "linear",
+                          "--sampler", "ode", "--gamma-scale", "0.3"], ["loss_b", "loss_s"]),
+    "bridger-endpoints-sde": (["--method", "bridger", "--velocity", "endpoints", "--sampler", "sde"],
+                              ["loss_a0", "loss_a1", "loss_s"]),
+    "ddim": (["--method", "ddim"], ["loss_x0"]),
+    "ddim-epsilon": (["--method", "ddim", "--prediction", "epsilon"], ["loss_eps"]),
+    "ddim-v": (["--method", "ddim", "--prediction", "v"], ["loss_v_ddpm"]),
     "residual": (["--method", "residual", "--source", "gaussian"], ["loss_residual"]),
 }
 

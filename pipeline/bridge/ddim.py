@@ -36,6 +36,7 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import Tensor
 
+from pipeline.bridge import defaults
 from pipeline.bridge.samplers import StepCallback
 
 SPACINGS = ("trailing", "leading")
@@ -47,8 +48,8 @@ HEADS = {"epsilon": "eps", "sample": "x0", "v": "v_ddpm"}   # the network's outp
 class DDIMConfig:
     train_steps: int = 100
     clip_sample: bool = True
-    spacing: str = "trailing"
-    prediction: str = "sample"
+    spacing: str = defaults.SPACING
+    prediction: str = defaults.PREDICTION
 
     def __post_init__(self) -> None:
         if self.spacing not in SPACINGS:

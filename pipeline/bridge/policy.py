@@ -15,7 +15,7 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
-from pipeline.bridge import ddim, residual
+from pipeline.bridge import ddim, defaults, residual
 from pipeline.bridge.losses import bridger_loss, heads_for
 from pipeline.bridge.samplers import METHODS, StepCallback, jump_sample, net_fields, net_heads, published_sde, sample
 from pipeline.bridge.schedules import Interpolant
@@ -27,16 +27,31 @@ SAMPLERS = ("jump", *METHODS, "published")
 SCORE_SAMPLERS = ("sde", "published")  # the samplers whose drift needs the score head
 
 
+SCORE_MIN_GAMMA = 0.1   # from d = 0.3 up, the score term changed the ODE's samples measurably (README)
+
+
+def default_score(sampler: str, gamma_scale: float) -> bool:
+    """Whether BRIDGeR trains the score head unless told: where the sampler's drift needs it
+    (sde, published), and for the ODE and jump samplers where γ is large enough for
+    E[z | a_t] = −ŝ to matter (on the 2D study: nothing at d = 0.03, a clear loss in EMD
+    without it at d = 0.3)."""
+    return sampler in SCORE_SAMPLERS or gamma_scale >= SCORE_MIN_GAMMA
+
+
 @dataclass(frozen=True)
 class PolicyConfig:
     method: str = "bridger"
     interpolant: Interpolant = field(default_factory=Interpolant)
-    velocity: str = "decomposed"      # bridger: "decomposed" (v) | "standard" (b) | "endpoints" (a0, a1) | "target" (a1)
-    score: bool = True                # bridger: train the score head ŝ (the SDE needs it; see losses.py)
-    sampler: str = "ode"              # bridger: "jump" | "ode" | "sde" | "heun" | "published"
+    # bridger: what the network predicts besides ŝ: "target" (â1) | "decomposed" (v) |
+    # "standard" (b) | "endpoints" (â0, â1); "target" with the jump sampler measured best (README)
+    velocity: str = defaults.VELOCITY
+    sampler: str = defaults.SAMPLER   # bridger: "jump" | "ode" | "sde" | "heun" | "published"
+    score: bool | None = None         # bridger: train the score head ŝ; None: `default_score`
     ddim: ddim.DDIMConfig = field(default_factory=ddim.DDIMConfig)
 
     def __post_init__(self) -> None:
+        if self.score is None:
+            object.__setattr__(self, "score", default_score(self.sampler, self.interpolant.gamma_scale))
         if self.method not in POLICY_METHODS:
             raise ValueError(f"method: unknown {self.method!r}; expected one of {POLICY_METHODS}")
         if self.sampler not in SAMPLERS:
@@ -66,6 +81,7 @@ class PolicyConfig:
         d = dict(d)
         if d.pop("published_sampler", False):    # runs written before "published" was a sampler
             d["sampler"] = "published"
+        d.setdefault("score", True)               # runs written before the score head was optional had one
         d["interpolant"] = Interpolant(**d.get("interpolant", {}))
         d["ddim"] = ddim.DDIMConfig.from_dict(d.get("ddim", {}))
         return cls(**d)
