@@ -51,6 +51,8 @@ def demo(
     device: str = typer.Option("auto", help="auto | cpu | cuda | cuda:N"),
     threads: int = typer.Option(1, help="torch CPU threads for fitting and training (evaluation uses 1); "
                                         "more than 1 is slower on a loaded machine"),
+    workers: Optional[int] = typer.Option(None, help="independent stages (trainings, evaluations) run side by "
+                                                     "side, this many at a time [default: one per core]"),
     overwrite: bool = typer.Option(False, help="redo every stage even where its manifest is current"),
 ) -> None:
     """Collect demonstrations, fit the CVAE, train BRIDGeR (CVAE, heuristic, Gaussian) and
@@ -59,9 +61,9 @@ def demo(
     from stages import demo as stage  # noqa: PLC0415
 
     cfg = stage.DemoConfig(out=out, budget=budget, setting=setting, demos=demos, policies=policies,
-                           tasks=tuple(t.strip() for t in tasks.split(",") if t.strip()), sampler=sampler, velocity=velocity, prediction=prediction,
-                           gamma_scale=gamma_scale, eps_scale=eps_scale, device=device, threads=threads,
-                           overwrite=overwrite)
+                           tasks=tuple(t.strip() for t in tasks.split(",") if t.strip()), sampler=sampler,
+                           velocity=velocity, prediction=prediction, gamma_scale=gamma_scale, eps_scale=eps_scale,
+                           device=device, threads=threads, workers=workers, overwrite=overwrite)
     with _progress() as (start, bar_console):
         result = stage.run(cfg, log=lambda line: bar_console.print(line), start=start)
     done = [k for k, v in result.skipped.items() if v]

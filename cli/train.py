@@ -68,6 +68,8 @@ def train(
     score: Optional[bool] = typer.Option(None, "--score/--no-score",
                                          help="bridger: train the score head ŝ [default: where the sampler needs it "
                                               "(sde, published) or --gamma-scale >= 0.1]"),
+    times: str = typer.Option(train_stage.TrainRunConfig.times,
+                              help="bridger: training times: uniform (t ~ U(0,1)) | beta (uniform in β(t))"),
     sampler: str = typer.Option(train_stage.TrainRunConfig.sampler,
                                 help="bridger: jump | ode | sde | heun | published (recorded for evaluation; "
                                      "`bridger evaluate --sampler` overrides it; see README)"),
@@ -103,7 +105,7 @@ def train(
     normalizer.json, train.parquet and manifest.json under $BRIDGER_RUNS/NAME."""
     cfg = train_stage.TrainRunConfig(
         dataset=dataset, method=method, source=source, interpolant=interpolant, power=power,
-        gamma_scale=gamma_scale, eps_scale=eps_scale, velocity=velocity, score=score, sampler=sampler,
+        gamma_scale=gamma_scale, eps_scale=eps_scale, velocity=velocity, score=score, times=times, sampler=sampler,
         prediction=prediction, net=net,
         down_dims=_dims(down_dims), hidden=hidden, depth=depth, steps=steps, batch_size=batch_size,
         lr=lr, weight_decay=weight_decay, warmup_steps=warmup_steps, grad_accum=grad_accum,

@@ -56,6 +56,7 @@ from stages import fit_source as fit_stage
 from stages import ingest as ingest_stage
 from stages import report as report_stage
 from stages import train as train_stage
+from stages.parallel import Job, default_workers, run_jobs
 from stages.common import (StageError, atomic_dir, datasets_dir, make_manifest, manifest_is_current, out_path,
                            runs_dir, write_json)
 
@@ -98,15 +99,13 @@ class Budget:
     max_tries_factor: int = 3
 
 
-# The scripted default, measured on 2 cores (1 torch thread; 727 s for `bridger demo`): the
-# residual MLP (width 512, 3 blocks: 2,145,536 parameters for DDIM, 2,375,360 for BRIDGeR's two
-# heads, about the U-Net 32,64,128's 2.09M) takes 25-31 ms a training step at batch 64 against
-# ~120 ms for that U-Net, so 5,000 steps fit where 1,200 U-Net steps did; 100 demonstrations
-# (collected in 23 s) and a 6,000-step CVAE (40 s; bare CVAE 0.22 success, 0.03 with 40 demos
-# and 1,500 steps). With 40 demos and 1,200 U-Net steps every policy stayed at 0-0.1 success.
-DEFAULT_SCRIPTED = Budget(demos=100, cvae_steps=6000, train_steps=5000, batch_size=64, warmup_steps=200,
-                          steps=(1, 2, 5, 10), episodes=20, seeds=(0, 1, 2), envs=20, net="mlp", hidden=512,
-                          depth=3)
+# The default network and budget for every setting (README, "Baselines that train"): a
+# residual MLP of width 128 and 3 blocks trained 30,000 steps of 64 windows. On the scripted
+# door data the learners were limited by optimizer steps, not width: width 512 at 5,000
+# steps took longer than width 128 at 30,000 and succeeded about half as often.
+DEFAULT_NET = dict(net="mlp", hidden=128, depth=3, train_steps=30000, batch_size=64, warmup_steps=200)
+DEFAULT_SCRIPTED = Budget(demos=100, cvae_steps=6000, steps=(1, 2, 5, 10), episodes=20, seeds=(0, 1, 2), envs=20,
+                          **DEFAULT_NET)
 
 BUDGETS: dict[str, dict[str, Budget]] = {
     "door-scripted": {
@@ -118,8 +117,8 @@ BUDGETS: dict[str, dict[str, Budget]] = {
     "adroit-expert": {
         "tiny": Budget(demos=2, cvae_steps=20, train_steps=20, batch_size=32, warmup_steps=5, steps=(5, 20),
                        episodes=2, seeds=(0,), envs=2, rerun_episodes=1, net="mlp", hidden=64),
-        "default": Budget(demos=25, cvae_steps=3000, train_steps=3000, batch_size=64, warmup_steps=200,
-                          steps=(5, 20, 80), episodes=20, seeds=(0, 1, 2), envs=20, net="mlp", hidden=512),
+        "default": Budget(demos=25, cvae_steps=3000, steps=(5, 20, 80), episodes=20, seeds=(0, 1, 2), envs=20,
+                          **DEFAULT_NET),
         "paper": Budget(demos=25, cvae_steps=10000, train_steps=50000, batch_size=256, warmup_steps=500,
                         steps=(5, 20, 80), episodes=100, seeds=(0, 1, 2), envs=25, down_dims=(256, 512, 1024),
                         cvae_hidden=1024, lr=1e-4),
@@ -127,10 +126,9 @@ BUDGETS: dict[str, dict[str, Budget]] = {
     "door-human": {
         "tiny": Budget(demos=0, cvae_steps=20, train_steps=20, batch_size=32, warmup_steps=5, steps=(5, 20),
                        episodes=2, seeds=(0,), envs=2, rerun_episodes=1),
-        # the scripted default's network and steps (what trains on 2 CPU cores), K = 5, 20, 80
-        "default": Budget(demos=0, cvae_steps=6000, train_steps=5000, batch_size=64, warmup_steps=200,
-                          steps=(5, 20, 80), episodes=20, seeds=(0, 1, 2), envs=20, net="mlp", hidden=512,
-                          depth=3),
+        # the scripted default's network and steps, K = 5, 20, 80
+        "default": Budget(demos=0, cvae_steps=6000, steps=(5, 20, 80), episodes=20, seeds=(0, 1, 2), envs=20,
+                          **DEFAULT_NET),
         # the paper's scale: its U-Net widths and batch, 3 seeds x 100 episodes (hours on a CPU)
         "paper": Budget(demos=0, cvae_steps=10000, train_steps=50000, batch_size=256, warmup_steps=500,
                         steps=(5, 20, 80), episodes=100, seeds=(0, 1, 2), envs=25, down_dims=(256, 512, 1024),
@@ -184,6 +182,9 @@ class DemoConfig:
     # torch CPU threads for training (evaluation uses 1). 1 by default: on a machine that
     # other jobs load, 2-thread OpenMP barriers made a 20-step training ~50x slower.
     threads: int | None = 1
+    # independent stages (the trainings, the evaluations) run side by side, this many at a
+    # time, each with `threads` torch threads (None: one per core)
+    workers: int | None = None
     overwrite: bool = False
 
 
@@ -414,32 +415,53 @@ def train_is_current(tcfg: train_stage.TrainRunConfig) -> bool:
     return manifest_is_current(final, "train", identity, inputs)
 
 
-def train_model(tcfg: train_stage.TrainRunConfig, overwrite: bool, log: Log, start: Start) -> tuple[Path, bool]:
-    final = runs_dir() / tcfg.out
-    if not overwrite and train_is_current(tcfg):
-        log(f"train: {final} is current, skipped")
-        return final, True
+def _train_job(tcfg: train_stage.TrainRunConfig, progress) -> dict:
+    """One training, in a worker process (stages.parallel) or inline."""
     t0 = time.perf_counter()
-    set_done = start(f"training {tcfg.out}", tcfg.steps)
     with torch_threads(tcfg.threads):
         outcome = train_stage.train_and_save(replace(tcfg, overwrite=True),
-                                             progress=lambda done, _total, _row: set_done(done))
-    loss = outcome.history[-1].get("loss", float("nan"))
-    log(f"train: {final} ({tcfg.steps} steps, final loss {loss:.4f}, {time.perf_counter() - t0:.0f} s)")
-    return final, False
+                                             progress=lambda done, total, _row: progress(done, total))
+    return {"folder": str(outcome.folder), "steps": tcfg.steps, "loss": outcome.history[-1].get("loss", float("nan")),
+            "wall_s": time.perf_counter() - t0}
 
 
-# ---- 4. evaluation -------------------------------------------------------------------------------
-def evaluate(ecfg: evaluate_stage.EvalConfig, label: str, log: Log, start: Start) -> tuple[Path, bool]:
-    """Run stages.evaluate; skipped (by the stage itself) when its manifest is current."""
-    before = _created(ecfg)
-    set_done = start(f"evaluating {label}", None)
-    folder = evaluate_stage.run(ecfg, progress=lambda _res, done, _total, _succ: set_done(done))
-    skipped = before is not None and before == _manifest_created(folder)
-    summary = json.loads((folder / "summary.json").read_text())
-    rates = ", ".join(f"K={k} {v['success_mean']:.2f}" for k, v in summary["by_steps"].items())
-    log(f"evaluate: {folder} " + ("is current, skipped" if skipped else f"({rates})"))
-    return folder, skipped
+def _evaluate_job(ecfg: evaluate_stage.EvalConfig, progress) -> dict:
+    t0 = time.perf_counter()
+    folder = evaluate_stage.run(ecfg, progress=lambda _res, done, total, _succ: progress(done, total))
+    return {"folder": str(folder), "wall_s": time.perf_counter() - t0}
+
+
+def evaluate_all(ecfgs: dict[str, evaluate_stage.EvalConfig], workers: int, skipped: dict, walls: dict, log: Log,
+                 start: Start) -> list[Path]:
+    """Run stages.evaluate for each config (each skipped by the stage itself when its manifest
+    is current), `workers` at a time; the folders in the order given."""
+    before = {label: _created(ecfg) for label, ecfg in ecfgs.items()}
+    jobs = [Job(label, _evaluate_job, (ecfg,)) for label, ecfg in ecfgs.items()]
+    results = run_jobs(jobs, workers, _combined(start, f"evaluating ({workers} at a time)", None))
+    folders = []
+    for label in ecfgs:
+        folder = Path(results[label]["folder"])
+        skipped[label] = before[label] is not None and before[label] == _manifest_created(folder)
+        walls[label] = results[label]["wall_s"]
+        summary = json.loads((folder / "summary.json").read_text())
+        rates = ", ".join(f"K={k} {v['success_mean']:.2f}" for k, v in summary["by_steps"].items())
+        log(f"evaluate: {folder} " + ("is current, skipped" if skipped[label] else f"({rates})"))
+        folders.append(folder)
+    return folders
+
+
+def _combined(start: Start, description: str, totals: dict[str, int] | None):
+    """One progress bar for several jobs: the sum of what each has done (of the sum of totals)."""
+    done: dict[str, int] = {}
+    set_done = None
+
+    def report(label: str, n: int, total: int) -> None:
+        nonlocal set_done
+        if set_done is None:
+            set_done = start(description, sum(totals.values()) if totals else None)
+        done[label] = n
+        set_done(sum(done.values()))
+    return report
 
 
 def _created(ecfg: evaluate_stage.EvalConfig) -> str | None:
@@ -599,6 +621,9 @@ def run(cfg: DemoConfig, log: Log | None = None, start: Start | None = None) -> 
     metas: dict[str, tuple[dict, Path, dict]] = {}
     common = dict(episodes=b.episodes, seeds=b.seeds, envs=min(b.envs, b.episodes), device=cfg.device,
                   overwrite=cfg.overwrite)
+    workers = cfg.workers if cfg.workers is not None else default_workers(cfg.threads or 1)
+    if workers < 1:
+        raise StageError(f"--workers {workers}: must be at least 1")
     tasks = tasks_of(cfg)
     if cfg.setting == "adroit-expert":
         for task in tasks:               # every policy present before any work starts
@@ -622,43 +647,49 @@ def run(cfg: DemoConfig, log: Log | None = None, start: Start | None = None) -> 
         _, skipped[label], cvae_figs = timed(label, fit_cvae, dataset.name, cvae_name, b, cfg.device,
                                              cfg.threads, cfg.overwrite, log, start)
         metas[task] = (data_meta, dataset, cvae_figs)
-        # 3. training
+        # 3. training, then 4. evaluation: independent stages, `workers` at a time
         runs = {}
+        todo = []
         for m in models_for(cfg.setting, task):
             tcfg = train_config(m, dataset.name, cvae_name, m.name(tprefix), b, cfg)
-            folder, skipped[f"train {m.name(tprefix)}"] = timed(f"train {m.name(tprefix)}", train_model, tcfg,
-                                                                cfg.overwrite, log, start)
-            runs[m] = folder
+            label = f"train {m.name(tprefix)}"
+            runs[m] = runs_dir() / tcfg.out
+            if not cfg.overwrite and train_is_current(tcfg):
+                log(f"train: {runs[m]} is current, skipped")
+                skipped[label], walls[label] = True, 0.0
+            else:
+                todo.append(Job(label, _train_job, (tcfg,)))
+        for label, res in run_jobs(todo, workers, _combined(start, f"training ({workers} at a time)",
+                                                            {j.label: j.args[0].steps for j in todo}),
+                                   threads=cfg.threads or 1).items():
+            skipped[label], walls[label] = False, res["wall_s"]
+            log(f"train: {res['folder']} ({res['steps']} steps, final loss {res['loss']:.4f}, {res['wall_s']:.0f} s)")
+        for m, folder in runs.items():
             params[m.name(tprefix)] = json.loads((folder / "manifest.json").read_text())["figures"]["params"]
         runs_all[task] = runs
-        # 4. evaluation
-        for m, folder in runs.items():
-            ecfg = evaluate_stage.EvalConfig(target=str(folder), steps=b.steps, **common)
-            f, skipped[f"evaluate {folder.name}"] = timed(f"evaluate {folder.name}", evaluate, ecfg, folder.name,
-                                                          log, start)
-            evals.append(f)
+        ecfgs = {f"evaluate {folder.name}": evaluate_stage.EvalConfig(target=str(folder), steps=b.steps, **common)
+                 for folder in runs.values()}
         for src in BARE_SOURCES:
             if src == "heuristic" and task not in HEURISTIC_TASKS:
                 continue
             ref = f"cvae:{cvae_name}" if src == "cvae" else src
             name = f"{tprefix}-eval-{src}"
-            ecfg = evaluate_stage.EvalConfig(target=ref, task=task, dataset=dataset.name, out=name,
-                                             obs_horizon=b.obs_horizon, pred_horizon=b.pred_horizon,
-                                             action_horizon=b.action_horizon, **common)
-            f, skipped[f"evaluate {name}"] = timed(f"evaluate {name}", evaluate, ecfg, name, log, start)
-            evals.append(f)
+            ecfgs[f"evaluate {name}"] = evaluate_stage.EvalConfig(
+                target=ref, task=task, dataset=dataset.name, out=name, obs_horizon=b.obs_horizon,
+                pred_horizon=b.pred_horizon, action_horizon=b.action_horizon, **common)
+        evals += evaluate_all(ecfgs, workers, skipped, walls, log, start)
     rerun_k = max([k for k in b.steps if k <= 5] or [min(b.steps)])
     rerun_run = runs_all[tasks[0]][Model("bridger", "cvae")]
     rcfg = evaluate_stage.EvalConfig(target=str(rerun_run), steps=(rerun_k,), episodes=b.rerun_episodes,
                                      seeds=(b.seeds[0],), envs=b.rerun_episodes, rerun=True,
                                      rerun_episodes=b.rerun_episodes, out=f"{prefix}-rerun", device=cfg.device,
                                      overwrite=cfg.overwrite)
-    rerun_folder, skipped["evaluate --rerun"] = timed("evaluate --rerun", evaluate, rcfg,
-                                                      f"{rerun_run.name} --rerun", log, start)
+    rerun_folder = evaluate_all({"evaluate --rerun": rcfg}, 1, skipped, walls, log, start)[0]
     # 5. report
     inputs = {f"eval{i}": f / "episodes.parquet" for i, f in enumerate(evals)}
     config = {**asdict(cfg), "budget_values": asdict(b), "out": str(out)}
     config.pop("overwrite")
+    config.pop("workers")          # how many stages ran at once changes no result
     result = DemoResult(out, out / "report.md", out / "report" / "table.md", out / "report" / "success_vs_steps.png",
                         rerun_folder / "rollouts.rrd", skipped)
     if not cfg.overwrite and manifest_is_current(out, "demo", config, inputs) and result.report.is_file():

@@ -84,6 +84,7 @@ class TrainRunConfig:
     velocity: str = PolicyConfig.velocity
     sampler: str = PolicyConfig.sampler
     score: bool | None = None                     # bridger: train the score head (None: policy.default_score)
+    times: str = PolicyConfig.times               # bridger: training times, uniform | beta
     prediction: str = DDIMConfig().prediction     # ddim: epsilon | sample | v
     net: str = "unet"
     down_dims: tuple[int, ...] = (256, 512, 1024)
@@ -211,7 +212,7 @@ def _policy_config(cfg: TrainRunConfig) -> PolicyConfig:
         raise StageError(f"--gamma-scale/--eps-scale: {exc}") from None
     try:
         return PolicyConfig(method=cfg.method, interpolant=interp, velocity=cfg.velocity, score=cfg.score,
-                            sampler=cfg.sampler, ddim=DDIMConfig(prediction=cfg.prediction))
+                            times=cfg.times, sampler=cfg.sampler, ddim=DDIMConfig(prediction=cfg.prediction))
     except ValueError as exc:
         raise StageError(f"--sampler {cfg.sampler} --velocity {cfg.velocity}: {exc}") from None
 

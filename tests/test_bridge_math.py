@@ -222,3 +222,19 @@ def test_jump_sampler_reads_the_target_from_any_head():
         return {"a1": g.mu1 + interp.beta(t) * g.sd1 ** 2 / S * (a - m), "s": interp.gamma(t) * g.s(t, a)}
     for K in (1, 3, 10):
         torch.testing.assert_close(torch.tensor(_jump_moments(g, K, a1_heads)), torch.tensor(_jump_moments(g, K)))
+
+
+def test_training_times_uniform_in_beta():
+    """times="beta" draws t = β⁻¹(u): β(t) is then uniform on [0, 1] (Kolmogorov–Smirnov
+    distance of 20,000 draws below 0.015), where uniform t puts 49% of β(t) above 0.875."""
+    from pipeline.bridge.losses import sample_times
+
+    interp = Interpolant("power", power=3)
+    gen = torch.Generator().manual_seed(0)
+    beta = torch.sort(interp.beta(sample_times(interp, 20_000, "target", "cpu", gen, "beta"))).values
+    ks = (beta - torch.linspace(0, 1, beta.numel())).abs().max()
+    assert float(ks) < 0.015
+    plain = interp.beta(sample_times(interp, 20_000, "target", "cpu", gen, "uniform"))
+    assert float((plain > 0.875).double().mean()) == pytest.approx(0.5, abs=0.02)
+    with pytest.raises(ValueError, match="times"):
+        sample_times(interp, 4, "target", "cpu", gen, "log")

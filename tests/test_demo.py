@@ -151,3 +151,19 @@ def test_adroit_expert_bad_input_exits_2(workdirs, args, message):
     res = CliRunner().invoke(load_commands(), ["demo", "--budget", "tiny", *args])
     assert res.exit_code == 2, res.output
     assert message in res.output
+
+
+@pytest.mark.slow
+def test_tiny_demo_gives_the_same_numbers_one_or_two_at_a_time(tmp_path, monkeypatch):
+    """The trainings and evaluations are seeded functions of their configs, so running them
+    two at a time in worker processes (stages/parallel.py) changes no number."""
+    stats = {}
+    for workers in (1, 2):
+        root = tmp_path / f"w{workers}"
+        monkeypatch.setenv("BRIDGER_RUNS", str(root / "runs"))
+        monkeypatch.setenv("BRIDGER_DATASETS", str(root / "datasets"))
+        res = CliRunner().invoke(load_commands(), ["demo", "--budget", "tiny", "--workers", str(workers),
+                                                   "--out", str(root / "demo")])
+        assert res.exit_code == 0, res.output
+        stats[workers] = json.loads((root / "demo" / "stats.json").read_text())
+    assert stats[1]["cells"] == stats[2]["cells"] and stats[1]["headline"] == stats[2]["headline"]

@@ -41,11 +41,22 @@ def heads_for(velocity: str, score: bool = True) -> tuple[str, ...]:
     return VELOCITIES[velocity] + (("s",) if score else ())
 
 
-def sample_times(interp: Interpolant, n: int, velocity: str, device, generator=None) -> Tensor:
-    """t ~ U(0, 1). The b target carries γ̇ z, whose variance ~ 1/t diverges at the ends
-    (its integral is infinite), so the standard parameterisation draws t from
-    U(t_start, 1 − t_end) instead."""
+TIMES = ("uniform", "beta")
+
+
+def sample_times(interp: Interpolant, n: int, velocity: str, device, generator=None,
+                 times: str = "uniform") -> Tensor:
+    """t ~ U(0, 1) ("uniform"), or t = β⁻¹(u), u ~ U(0, 1) ("beta": uniform in how far the
+    interpolant has moved from a0 to a1; on the power-3 interpolant β(0.2) = 0.49 already, so
+    uniform t spends four fifths of the samples on the easy second half). Either way each head
+    regresses onto its conditional expectation; only where the samples go changes. The b
+    target carries γ̇ z, whose variance ~ 1/t diverges at the ends (its integral is infinite),
+    so the standard parameterisation keeps t in [t_start, 1 − t_end]."""
+    if times not in TIMES:
+        raise ValueError(f"times: unknown {times!r}; expected one of {TIMES}")
     t = torch.rand(n, device=device, generator=generator)
+    if times == "beta":
+        t = interp.beta_inv(t)
     if velocity == "standard":
         t = interp.t_start + (1 - interp.t_start - interp.t_end) * t
     return t
@@ -92,8 +103,8 @@ def target_from_heads(interp: Interpolant, out: dict[str, Tensor], a: Tensor, t:
 
 
 def bridger_loss(net, interp: Interpolant, a0: Tensor, a1: Tensor, cond: Tensor | None,
-                 velocity: str = "decomposed", generator=None,
-                 score: bool = True) -> tuple[Tensor, dict[str, Tensor]]:
+                 velocity: str = "decomposed", generator=None, score: bool = True,
+                 times: str = "uniform") -> tuple[Tensor, dict[str, Tensor]]:
     """Monte-Carlo estimate of the sum of the heads' regression losses (L_v + L_s for
     "decomposed", L_b + L_s for "standard", L_a0 + L_a1 [+ L_s] for "endpoints", ...).
 
@@ -103,7 +114,7 @@ def bridger_loss(net, interp: Interpolant, a0: Tensor, a1: Tensor, cond: Tensor 
     left to the caller's log steps, so a GPU step never waits).
     """
     heads = heads_for(velocity, score)
-    t = sample_times(interp, a1.shape[0], velocity, a1.device, generator)             # (B,)
+    t = sample_times(interp, a1.shape[0], velocity, a1.device, generator, times)      # (B,)
     z = torch.randn(a1.shape, device=a1.device, generator=generator, dtype=a1.dtype)  # (B, H, A)
     a_t = interp.interpolate(t, a0, a1, z)
     pred = net(a_t, t, cond)

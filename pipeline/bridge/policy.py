@@ -16,7 +16,7 @@ import torch
 from torch import Tensor
 
 from pipeline.bridge import ddim, defaults, residual
-from pipeline.bridge.losses import bridger_loss, heads_for
+from pipeline.bridge.losses import TIMES, bridger_loss, heads_for
 from pipeline.bridge.samplers import METHODS, StepCallback, jump_sample, net_fields, net_heads, published_sde, sample
 from pipeline.bridge.schedules import Interpolant
 
@@ -47,6 +47,7 @@ class PolicyConfig:
     velocity: str = defaults.VELOCITY
     sampler: str = defaults.SAMPLER   # bridger: "jump" | "ode" | "sde" | "heun" | "published"
     score: bool | None = None         # bridger: train the score head ŝ; None: `default_score`
+    times: str = "uniform"            # bridger: training times, "uniform" in t | "beta" (uniform in β(t))
     ddim: ddim.DDIMConfig = field(default_factory=ddim.DDIMConfig)
 
     def __post_init__(self) -> None:
@@ -57,6 +58,8 @@ class PolicyConfig:
         if self.sampler not in SAMPLERS:
             raise ValueError(f"sampler: unknown {self.sampler!r}; expected one of {SAMPLERS}")
         heads_for(self.velocity, self.score)
+        if self.times not in TIMES:
+            raise ValueError(f"times: unknown {self.times!r}; expected one of {TIMES}")
         if self.method == "bridger" and not self.score and self.sampler in SCORE_SAMPLERS:
             raise ValueError(f"sampler {self.sampler}: its drift needs the score, and this model has no score "
                              f"head (trained with score=False, for the ODE)")
@@ -100,7 +103,7 @@ class Policy:
             raise ValueError(f"{c.method}: the loss needs source actions a0")
         if c.method == "residual":
             return residual.residual_loss(self.net, a0, a1, cond)
-        return bridger_loss(self.net, c.interpolant, a0, a1, cond, c.velocity, generator, c.score)
+        return bridger_loss(self.net, c.interpolant, a0, a1, cond, c.velocity, generator, c.score, c.times)
 
     @torch.no_grad()
     def sample(self, cond: Tensor | None, a0: Tensor, steps: int,

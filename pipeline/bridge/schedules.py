@@ -54,6 +54,10 @@ class Interpolant:
     def beta(self, t: Tensor) -> Tensor:
         return t if self.kind == "linear" else 1 - (1 - t) ** self.power
 
+    def beta_inv(self, u: Tensor) -> Tensor:
+        """The time at which β(t) = u (β increases from 0 to 1)."""
+        return u if self.kind == "linear" else 1 - (1 - u) ** (1 / self.power)
+
     def dalpha(self, t: Tensor) -> Tensor:
         if self.kind == "linear":
             return -torch.ones_like(t)
