@@ -7,7 +7,8 @@ import importlib.util
 import json
 from pathlib import Path
 
-MODULES = ["bench.sampling", "bench.training", "bench.data", "bench.rollout", "bench.grasp", "bench.grasp_model"]
+MODULES = ["bench.sampling", "bench.training", "bench.data", "bench.rollout", "bench.grasp", "bench.grasp_model",
+           "bench.score"]
 
 
 def main() -> None:

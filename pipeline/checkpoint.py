@@ -20,6 +20,7 @@ import uuid
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
@@ -33,9 +34,18 @@ class CheckpointError(ValueError):
     """A run folder that cannot be loaded; the message names the file."""
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def _atomic(path: Path, write) -> None:
+    """Write through a temporary name and rename; the file gets the usual mode (0666 less the
+    umask), not the 0600 that some writers (safetensors) give their files."""
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
     write(tmp)
+    os.chmod(tmp, 0o666 & ~_umask())
     os.replace(tmp, path)
 
 
@@ -69,22 +79,51 @@ def load_run(folder: str | Path, device: str | torch.device = "cpu") -> LoadedRu
             raise CheckpointError(f"{folder / name}: missing (is {folder} a training run?)")
     try:
         config = json.loads((folder / "config.json").read_text())
+        if not isinstance(config, dict):
+            raise TypeError(f"a JSON {type(config).__name__}, not an object")
         pcfg = PolicyConfig.from_dict(config["policy"])
         spec = dict(config["net"])
         net = build_net(spec.pop("kind"), **spec)
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"{folder / 'config.json'}: not a valid run config ({exc})") from None
+    normalizer = load_normalizer(folder / "normalizer.json", config)
     try:
         tensors = load_file(str(folder / "model.safetensors"))
     except Exception as exc:  # safetensors raises its own error types
         raise CheckpointError(f"{folder / 'model.safetensors'}: cannot read ({exc})") from None
+    bad = [k for k, v in tensors.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad:
+        raise CheckpointError(f"{folder / 'model.safetensors'}: non-finite values in {len(bad)} tensor(s), "
+                              f"first {bad[0]!r} (a diverged or damaged run)")
     ema = {k[4:]: v for k, v in tensors.items() if k.startswith("ema.")}
     try:
         net.load_state_dict(ema or tensors)
     except RuntimeError as exc:
         raise CheckpointError(f"{folder / 'model.safetensors'}: weights do not match config.json ({exc})") from None
     net = net.to(device).eval()
-    return LoadedRun(Policy(pcfg, net), Normalizer.load(folder / "normalizer.json"), config)
+    return LoadedRun(Policy(pcfg, net), normalizer, config)
+
+
+def load_normalizer(path: Path, config: dict) -> Normalizer:
+    """normalizer.json, checked: valid JSON, finite bounds with low <= high, and as many
+    dimensions as the run's config says (obs_dim, action_dim)."""
+    try:
+        norm = Normalizer.load(path)
+    except FileNotFoundError:
+        raise CheckpointError(f"{path}: missing") from None
+    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise CheckpointError(f"{path}: not a valid normaliser ({type(exc).__name__}: {exc})") from None
+    for name, mm, dim in (("obs", norm.obs, config.get("obs_dim")), ("action", norm.action, config.get("action_dim"))):
+        if mm.low.ndim != 1 or mm.low.shape != mm.high.shape:
+            raise CheckpointError(f"{path}: {name} low/high must be two lists of one length "
+                                  f"(got shapes {mm.low.shape}, {mm.high.shape})")
+        if dim is not None and mm.low.shape[0] != dim:
+            raise CheckpointError(f"{path}: {name} has {mm.low.shape[0]} dimensions; config.json says {dim}")
+        if not (np.isfinite(mm.low).all() and np.isfinite(mm.high).all()):
+            raise CheckpointError(f"{path}: {name} bounds are not all finite")
+        if (mm.low > mm.high).any():
+            raise CheckpointError(f"{path}: {name} low exceeds high in dimension {int(np.argmax(mm.low > mm.high))}")
+    return norm
 
 
 # ---- resumable training state ---------------------------------------------------------------

@@ -179,6 +179,10 @@ class Hooks(RolloutHook):
 
 # --- the rollout ---------------------------------------------------------------------------
 
+class NonFiniteAction(ValueError):
+    """A policy or source returned NaN or ±inf; the rollout stops before stepping any env."""
+
+
 def _subtask_rule(task) -> Callable[[dict, bool], int] | None:
     """The task's sub-task counter if it has one (Kitchen); None: count = success (0/1)."""
     rule = getattr(task, "subtasks", None)
@@ -283,8 +287,13 @@ def _plan(slots: list[_Slot], chunk_fn: ChunkFn, normalizer: Normalizer, to: int
     if isinstance(chunk, torch.Tensor):
         chunk = chunk.detach().float().cpu().numpy()
     elapsed = time.perf_counter() - t0
+    chunk = np.asarray(chunk, dtype=np.float64)
+    if not np.isfinite(chunk).all():
+        row = int(np.argwhere(~np.isfinite(chunk))[0][0])
+        raise NonFiniteAction(f"the policy produced a non-finite action (episode key {slots[row].key}, env step "
+                              f"{env_step}); nothing was sent to the environment")
     low, high, dtype = bounds
-    executed = normalizer.action.unnormalize(np.asarray(chunk, dtype=np.float64)[:, to - 1:to - 1 + ha])
+    executed = normalizer.action.unnormalize(chunk[:, to - 1:to - 1 + ha])
     executed = np.clip(executed, low, high).astype(dtype)                        # (N, Ha, A)
     for s, c in zip(slots, executed):
         s.queue = deque(c)

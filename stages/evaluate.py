@@ -36,8 +36,8 @@ from pipeline.bridge.policy import Policy
 from pipeline.checkpoint import CheckpointError, load_run
 from pipeline.data.normalize import MinMax, Normalizer
 from pipeline.envs.registry import TASKS, get_task
-from pipeline.rollout import (EpisodeResult, Window, episode_key, policy_chunk_fn, rollout, source_chunk_fn,
-                              window_from_dict)
+from pipeline.rollout import (EpisodeResult, NonFiniteAction, Window, episode_key, policy_chunk_fn, rollout,
+                              source_chunk_fn, window_from_dict)
 from stages.common import (StageError, atomic_dir, datasets_dir, make_manifest, manifest_is_current, out_path,
                            runs_dir, source_code_inputs, write_json)
 
@@ -432,8 +432,12 @@ def _run(cfg: EvalConfig, device: torch.device, progress, t_start: float) -> Pat
                         from pipeline.viz_rollout import RerunRolloutHook  # noqa: PLC0415
                         hook = RerunRolloutHook(rec, {episode_key(seed, e): f"/eval/K{k}/seed{seed}/ep{e}"
                                                       for e in range(n_logged)}, task.action_dim, cfg.camera_every)
-                    results = rollout(task, envs, chunk_fn, target.normalizer, target.window, keys,
-                                      hook=hook, on_episode=on_episode)
+                    try:
+                        results = rollout(task, envs, chunk_fn, target.normalizer, target.window, keys,
+                                          hook=hook, on_episode=on_episode)
+                    except NonFiniteAction as exc:
+                        raise StageError(f"{target.run_dir or target.source_ref} at K = {k}, seed {seed}: {exc}; "
+                                         f"no evaluation was written") from None
                     rows += [_row(target, k, seed, e, r) for e, r in enumerate(results)]
         finally:
             for env in envs:

@@ -101,9 +101,10 @@ def run_task(target: str) -> str | None:
     for candidate in (Path(target), runs_dir() / target):
         if (candidate / "config.json").is_file():
             try:
-                return json.loads((candidate / "config.json").read_text()).get("task") or ""
-            except (OSError, json.JSONDecodeError):
-                return ""
+                config = json.loads((candidate / "config.json").read_text())
+            except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+                return ""       # load_run names the damage
+            return (config.get("task") or "") if isinstance(config, dict) else ""
     return None
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 import multiprocessing
 import os
 import queue as queue_mod
+import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from typing import Callable
@@ -42,7 +43,14 @@ def _init(threads: int) -> None:
 
 
 def _call(fn: Callable, args: tuple, label: str, reports) -> object:
-    return fn(*args, progress=lambda done, total: reports.put((label, done, total)))
+    last = [0.0]
+
+    def report(done: int, total: int | None) -> None:   # a few reports a second cross the queue, not one a step
+        now = time.monotonic()
+        if now - last[0] >= 0.25 or (total is not None and done >= total):
+            last[0] = now
+            reports.put((label, done, total))
+    return fn(*args, progress=report)
 
 
 def run_jobs(jobs: list[Job], workers: int, progress: Progress | None = None, threads: int = 1) -> dict:

@@ -118,6 +118,28 @@ def test_non_finite_values(tmp_path, workdirs, bad):
           says=f"{path}: episode 0: actions hold 1 NaN or infinite values (first at step 3)")
 
 
+def test_value_that_overflows_float32(tmp_path, workdirs):
+    """1e39 is finite in float64 and inf in the float32 that steps.parquet stores."""
+    d = demos()
+    d[1]["observations"][2, 5] = 1e39
+    path = demo_pickle(tmp_path / "door.pickle", d)
+    fails(workdirs, "ingest", f"dapg:{path}", "--name", "x",
+          says=f"{path}: episode 1: observations overflow float32 (|value| > 3.4e38) or are 1 NaN or infinite "
+               "values (first at step 2)")
+
+
+def test_complex_values_are_refused(tmp_path, workdirs):
+    d = demos()
+    d[0]["actions"] = d[0]["actions"] + 1j
+    path = demo_pickle(tmp_path / "door.pickle", d)
+    fails(workdirs, "ingest", f"dapg:{path}", "--name", "x", says="actions are not real numbers (dtype complex128)")
+
+
+def test_zero_dimensional_observations(tmp_path, workdirs):
+    path = demo_pickle(tmp_path / "door.pickle", demos(obs=0))
+    fails(workdirs, "ingest", f"dapg:{path}", "--name", "x", says="need at least one dimension")
+
+
 def test_non_finite_in_hdf5(tmp_path, workdirs):
     obs = np.ones((10, 3))
     obs[4, 0] = np.nan

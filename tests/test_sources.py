@@ -264,6 +264,18 @@ def test_split_ref():
         split_ref("gaussian+sharpen=2")
     with pytest.raises(ValueError, match="malformed"):
         split_ref("gaussian+noise=-1")
+    with pytest.raises(ValueError, match="not a finite number"):
+        split_ref("gaussian+noise=1e999")            # parses to inf
+
+
+def test_source_arguments_are_checked(bimodal):
+    """A kind that takes no argument refuses one (it used to be ignored); one that needs it says so."""
+    _, norm = bimodal
+    for ref, says in (("gaussian:foo", "takes no argument"), ("heuristic:x", "takes no argument"),
+                      ("gaussian:", "takes no argument"), ("cvae", "needs an argument, cvae:RUN"),
+                      ("dapg:", "needs an argument, dapg:PATH")):
+        with pytest.raises(ValueError, match=says):
+            make_source(ref, ctx_for(norm))
 
 
 def test_noise_adds_variance(bimodal, constant_kind):

@@ -51,12 +51,76 @@ def write_dataset(folder: str | Path, steps: Steps, meta: dict,
 
 
 def load_meta(folder: str | Path) -> dict:
-    return read_json(Path(folder) / META_FILE, f"{Path(folder)} is not a dataset folder")
+    """meta.json, checked to be an object of a format version this code reads."""
+    path = Path(folder) / META_FILE
+    meta = read_json(path, f"{Path(folder)} is not a dataset folder")
+    if not isinstance(meta, dict):
+        raise DataError(f"{path}: a JSON {type(meta).__name__}, not the object a dataset's meta.json is")
+    version = meta.get("format_version")
+    if version != FORMAT_VERSION:
+        raise DataError(f"{path}: format_version {version!r}; this version of bridger reads format "
+                        f"{FORMAT_VERSION} (re-ingest the data)")
+    for key in ("obs_dim", "action_dim", "num_steps", "num_episodes"):
+        if not isinstance(meta.get(key), int) or isinstance(meta.get(key), bool) or meta[key] < 0:
+            raise DataError(f"{path}: {key} is {meta.get(key)!r}, not a count")
+    return meta
 
 
 def load_steps(folder: str | Path) -> Steps:
     """The training table of a dataset folder."""
     return read_table(Path(folder) / TABLE_FILE)
+
+
+def load_checked_steps(folder: str | Path, meta: dict) -> Steps:
+    """steps.parquet, cross-checked against meta.json before anything trains on it: the
+    counts and dims, the episode and frame indices, finite values, the min/max statistics
+    the normaliser is built from (recomputed), and an episodes.mcap with a readable summary.
+    A fuller check, the MCAP re-read message by message, is `bridger datasets verify`."""
+    folder = Path(folder)
+    steps = load_steps(folder)
+    where, problems = folder / TABLE_FILE, []
+    for key, value in (("num_steps", len(steps)), ("num_episodes", steps.num_episodes),
+                       ("obs_dim", steps.obs_dim), ("action_dim", steps.action_dim)):
+        if meta.get(key) != value:
+            problems.append(f"meta.json {key} is {meta.get(key)}, {TABLE_FILE} has {value}")
+    ep, fr = steps.episode_index.astype(np.int64), steps.frame_index.astype(np.int64)
+    step = np.diff(ep)
+    if len(ep) and (ep[0] != 0 or (step < 0).any() or (step > 1).any()):
+        problems.append("episode_index does not run 0, 1, 2, ... in order")
+    else:
+        new = np.r_[True, step == 1]
+        if (fr[new] != 0).any() or (np.diff(fr)[~new[1:]] != 1).any():
+            problems.append("frame_index does not restart at 0 and count up within each episode")
+    for name in ("observation", "action", "reward"):
+        if not np.isfinite(getattr(steps, name)).all():
+            problems.append(f"{name} holds NaN or infinite values")
+    stats = meta.get("stats") if isinstance(meta.get("stats"), dict) else {}
+    for name in ("observation", "action"):
+        x = getattr(steps, name).astype(np.float64)
+        for stat, value in (("min", x.min(0)), ("max", x.max(0))):
+            have = (stats.get(name) or {}).get(stat)
+            try:
+                same = have is not None and np.allclose(np.asarray(have, dtype=np.float64), value,
+                                                        rtol=1e-9, atol=1e-12)
+            except (TypeError, ValueError):
+                same = False
+            if not same:
+                problems.append(f"meta.json stats.{name}.{stat} differ from {TABLE_FILE}")
+    mcap = folder / MCAP_FILE
+    try:
+        with open(mcap, "rb") as f:
+            from mcap.reader import make_reader  # noqa: PLC0415
+
+            if make_reader(f).get_summary() is None:
+                problems.append(f"{MCAP_FILE} has no summary section (truncated?)")
+    except FileNotFoundError:
+        problems.append(f"{MCAP_FILE} is missing")
+    except Exception as exc:  # the mcap reader raises its own error types on damaged files
+        problems.append(f"{MCAP_FILE} is not readable ({type(exc).__name__}: {exc})")
+    if problems:
+        raise DataError(f"{where}: the dataset is not consistent: " + "; ".join(problems)
+                        + " (`bridger datasets verify` checks it fully; re-ingest it)")
+    return steps
 
 
 def _stats_differences(stats: dict, want: dict) -> list[str]:

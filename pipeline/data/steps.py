@@ -66,9 +66,11 @@ class Episode:
                  success=np.zeros(t, bool) if success is None else np.asarray(success),
                  seed=seed)
         ep.validate(where)
-        ep.observation = ep.observation.astype(np.float32)
-        ep.action = ep.action.astype(np.float32)
+        with np.errstate(over="ignore"):        # an overflow is reported just below, by name
+            ep.observation = ep.observation.astype(np.float32)
+            ep.action = ep.action.astype(np.float32)
         ep.reward = ep.reward.astype(np.float64).reshape(t)
+        ep.validate(where, stored=True)          # what is written must be finite too (1e39 -> inf in float32)
         for name in ("terminated", "truncated", "success"):
             setattr(ep, name, getattr(ep, name).astype(bool).reshape(t))
         return ep
@@ -76,14 +78,18 @@ class Episode:
     def __len__(self) -> int:
         return len(self.observation)
 
-    def validate(self, where: str) -> None:
-        """Raise DataError naming `where` when shapes disagree or values are not finite."""
+    def validate(self, where: str, stored: bool = False) -> None:
+        """Raise DataError naming `where` when shapes disagree or values are not finite real
+        numbers (`stored`: checking the float32 / float64 arrays that will be written)."""
         obs, act = self.observation, self.action
         if obs.ndim != 2 or act.ndim != 2:
             raise DataError(f"{where}: observations and actions must be 2-D (T, dim); "
                             f"got observations {obs.shape} and actions {act.shape}")
         if len(obs) == 0:
             raise DataError(f"{where}: episode has no steps")
+        if obs.shape[1] == 0 or act.shape[1] == 0:
+            raise DataError(f"{where}: observations and actions need at least one dimension; got "
+                            f"observations {obs.shape} and actions {act.shape}")
         if len(obs) != len(act):
             raise DataError(f"{where}: {len(obs)} observations but {len(act)} actions")
         for name in ("reward", "terminated", "truncated", "success"):
@@ -91,12 +97,14 @@ class Episode:
             if n != len(obs):
                 raise DataError(f"{where}: {name} has {n} values for {len(obs)} steps")
         for name, arr in (("observations", obs), ("actions", act), ("rewards", self.reward)):
-            if not np.issubdtype(np.asarray(arr).dtype, np.number):
-                raise DataError(f"{where}: {name} are not numeric (dtype {np.asarray(arr).dtype})")
-            bad = ~np.isfinite(np.asarray(arr, dtype=np.float64))
+            dtype = np.asarray(arr).dtype
+            if not np.issubdtype(dtype, np.number) or np.issubdtype(dtype, np.complexfloating):
+                raise DataError(f"{where}: {name} are not real numbers (dtype {dtype})")
+            bad = ~np.isfinite(np.asarray(arr) if stored else np.asarray(arr, dtype=np.float64))
             if bad.any():
                 row = int(np.argwhere(bad)[0][0])
-                raise DataError(f"{where}: {name} hold {int(bad.sum())} NaN or infinite values "
+                kind = "overflow float32 (|value| > 3.4e38) or are" if stored else "hold"
+                raise DataError(f"{where}: {name} {kind} {int(bad.sum())} NaN or infinite values "
                                 f"(first at step {row})")
 
 

@@ -41,8 +41,10 @@ def write_table(path: str | Path, steps: Steps) -> None:
 
 def _vectors(table: pa.Table, name: str, path: Path) -> np.ndarray:
     col = table.column(name).combine_chunks()
-    if not pa.types.is_fixed_size_list(col.type):
-        raise DataError(f"{path}: column {name} is {col.type}, expected fixed_size_list<float>")
+    if not pa.types.is_fixed_size_list(col.type) or col.type.value_type != pa.float32():
+        raise DataError(f"{path}: column {name} is {col.type}, the schema says fixed_size_list<float32>")
+    if col.null_count or col.values.null_count:
+        raise DataError(f"{path}: column {name} holds nulls")
     dim = col.type.list_size
     return col.values.to_numpy(zero_copy_only=False).astype(np.float32).reshape(len(col), dim)
 
@@ -58,6 +60,12 @@ def read_table(path: str | Path) -> Steps:
     missing = [c for c in Steps.COLUMNS if c not in table.column_names]
     if missing:
         raise DataError(f"{path}: missing columns {missing}")
+    for name, want in _SCALARS.items():
+        col = table.column(name)
+        if col.type != want:
+            raise DataError(f"{path}: column {name} is {col.type}, the schema says {want}")
+        if col.null_count:
+            raise DataError(f"{path}: column {name} holds {col.null_count} nulls")
     scal = {n: table.column(n).to_numpy() for n in _SCALARS}
     return Steps(episode_index=scal["episode_index"].astype(np.int32),
                  frame_index=scal["frame_index"].astype(np.int32),

@@ -128,7 +128,9 @@ def make_loader(dataset: WindowDataset, batch_size: int, shuffle: bool = True, s
 def load_training_data(folder, spec: WindowSpec = WindowSpec(), windows: int | None = None,
                        episodes: int | None = None, seed: int = 0) -> WindowDataset:
     """A dataset folder's windows, normalised with the statistics in its meta.json."""
-    from pipeline.data.dataset import load_meta, load_steps  # noqa: PLC0415
+    from pipeline.data.dataset import load_checked_steps, load_meta  # noqa: PLC0415
 
-    normalizer = Normalizer.from_stats(load_meta(folder)["stats"])
-    return WindowDataset(load_steps(folder), normalizer, spec, windows, episodes, seed)
+    meta = load_meta(folder)
+    steps = load_checked_steps(folder, meta)
+    normalizer = Normalizer.from_stats(meta["stats"])
+    return WindowDataset(steps, normalizer, spec, windows, episodes, seed)

@@ -46,12 +46,13 @@ def grasp_normalizer(meta: dict) -> Normalizer:
 def grasp_windows(folder, meta: dict, windows: int | None = None, episodes: int | None = None,
                   seed: int = 0) -> WindowDataset:
     """The dataset's (point cloud, grasp) pairs as windows of one step, grasp-normalised."""
-    from pipeline.data.dataset import load_steps  # noqa: PLC0415
+    from pipeline.data.dataset import load_checked_steps  # noqa: PLC0415
 
     normalizer = grasp_normalizer(meta)
-    data = WindowDataset(load_steps(folder), normalizer, GRASP_WINDOW, None, episodes, seed)
+    steps = load_checked_steps(folder, meta)
+    data = WindowDataset(steps, normalizer, GRASP_WINDOW, None, episodes, seed)
     if windows is not None:
-        data = WindowDataset(load_steps(folder), normalizer, GRASP_WINDOW, windows, episodes, seed)
+        data = WindowDataset(steps, normalizer, GRASP_WINDOW, windows, episodes, seed)
     return data
 
 

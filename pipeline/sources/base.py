@@ -58,6 +58,9 @@ SOURCE_KINDS: dict[str, Callable[[str, SourceContext], Source]] = {
 }
 
 
+SOURCE_ARGS = {"cvae": "RUN", "dapg": "PATH"}   # the kinds that take ":ARG"; the others take none
+
+
 def make_source(ref: str, ctx: SourceContext) -> Source:
     """Build the source named by `ref` ("kind" or "kind:ARG"), optionally degraded by
     trailing "+noise=SIGMA" / "+blend=P" suffixes (pipeline/sources/degrade.py)."""
@@ -67,5 +70,9 @@ def make_source(ref: str, ctx: SourceContext) -> Source:
     kind, _, arg = base_ref.partition(":")
     if kind not in SOURCE_KINDS:
         raise ValueError(f"source: unknown kind {kind!r} in {ref!r}; known: {', '.join(sorted(SOURCE_KINDS))}")
+    if kind in SOURCE_ARGS and not arg:
+        raise ValueError(f"source {ref!r}: {kind} needs an argument, {kind}:{SOURCE_ARGS[kind]}")
+    if kind not in SOURCE_ARGS and (arg or base_ref.endswith(":")):
+        raise ValueError(f"source {ref!r}: {kind} takes no argument (got {arg!r})")
     source = SOURCE_KINDS[kind](arg, ctx)
     return degrade(source, mods, ctx, ref) if mods else source

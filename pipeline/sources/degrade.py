@@ -14,6 +14,7 @@ Both draw from the caller's generator, so a degraded source is as repeatable as 
 """
 from __future__ import annotations
 
+import math
 import re
 
 import torch
@@ -40,7 +41,10 @@ def split_ref(ref: str) -> tuple[str, list[tuple[str, float]]]:
                 raise ValueError(f"source {ref!r}: unknown or malformed degradation {parts[-1]!r}; "
                                  f"accepted: +noise=SIGMA (>= 0), +blend=P (in [0, 1])")
             break
-        mods.insert(0, (match.group(1), float(match.group(2))))
+        value = float(match.group(2))
+        if not math.isfinite(value):
+            raise ValueError(f"source {ref!r}: {parts[-1]!r} is not a finite number")
+        mods.insert(0, (match.group(1), value))
         parts.pop()
     return "+".join(parts), mods
 
