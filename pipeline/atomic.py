@@ -10,17 +10,28 @@ from pathlib import Path
 from typing import Callable, Iterator
 
 
+def stale_temporaries(final: str | Path) -> list[Path]:
+    """The temporary and replaced folders an interrupted `atomic_dir` of `final` left behind."""
+    final = Path(final)
+    if not final.parent.is_dir():
+        return []
+    return sorted(p for pattern in (f".{final.name}.tmp-*", f".{final.name}.old-*")
+                  for p in final.parent.glob(pattern))
+
+
 @contextlib.contextmanager
 def atomic_dir(final: str | Path, overwrite: bool = False,
                exists: Callable[[Path], Exception] | None = None) -> Iterator[Path]:
     """Yield a temporary folder beside `final`; rename it to `final` when the block succeeds.
 
     On any exception the temporary folder is removed and `final` is untouched. When `final`
-    exists and not `overwrite`, raise `exists(final)` (default FileExistsError) first.
+    exists and not `overwrite`, raise `exists(final)` (default FileExistsError), both before
+    the block and at the rename: a folder that appeared meanwhile is never replaced.
     """
     final = Path(final)
+    refuse = exists or (lambda p: FileExistsError(f"{p}: already exists"))
     if final.exists() and not overwrite:
-        raise (exists or (lambda p: FileExistsError(f"{p}: already exists")))(final)
+        raise refuse(final)
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = final.with_name(f".{final.name}.tmp-{uuid.uuid4().hex[:8]}")
     tmp.mkdir()
@@ -29,6 +40,9 @@ def atomic_dir(final: str | Path, overwrite: bool = False,
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    if final.exists() and not overwrite:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise refuse(final)
     if final.exists():
         trash = final.with_name(f".{final.name}.old-{uuid.uuid4().hex[:8]}")
         os.replace(final, trash)

@@ -9,9 +9,12 @@ headline figures.
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import hashlib
 import json
 import os
+import re
+import shutil
 import subprocess
 import sys
 import time
@@ -21,6 +24,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from pipeline.atomic import atomic_dir as _atomic_dir
+from pipeline.atomic import stale_temporaries
 
 
 class StageError(Exception):
@@ -37,12 +41,76 @@ class StageError(Exception):
         return str(self)
 
 
+def _root(env: str, default: str) -> Path:
+    path = Path(os.environ.get(env, default))
+    if path.exists() and not path.is_dir():
+        raise StageError(f"{env}={path}: is a file, not a folder (point {env} at a folder)")
+    return path
+
+
 def datasets_dir() -> Path:
-    return Path(os.environ.get("BRIDGER_DATASETS", "datasets"))
+    return _root("BRIDGER_DATASETS", "datasets")
 
 
 def runs_dir() -> Path:
-    return Path(os.environ.get("BRIDGER_RUNS", "runs"))
+    return _root("BRIDGER_RUNS", "runs")
+
+
+NAME_MAX = 100
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
+
+
+def check_name(option: str, name: str) -> str:
+    """A dataset or run name: letters, digits, '.', '_' and '-', starting with a letter or
+    digit, at most NAME_MAX characters (the whole string: no trailing newline slips through)."""
+    if not _NAME.fullmatch(name) or len(name) > NAME_MAX:
+        raise StageError(f"{option} {name!r}: use up to {NAME_MAX} letters, digits, '.', '_' and '-', "
+                         f"starting with a letter or digit")
+    return name
+
+
+@contextlib.contextmanager
+def output_lock(final: str | Path) -> Iterator[None]:
+    """Hold an exclusive lock on the output `final` for the whole run: a second writer of the
+    same name fails at once (exit 2, naming the process that holds it). With the lock held, the
+    temporary folders an interrupted writer of `final` left behind are removed: no live writer
+    can own them."""
+    final = Path(final)
+    try:
+        final.parent.mkdir(parents=True, exist_ok=True)
+        lock_path = final.parent / f".{final.name}.lock"
+        handle = open(lock_path, "a+")
+    except OSError as exc:
+        raise StageError(f"{final.parent}: cannot write there ({exc.strerror})") from None
+    try:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            holder = handle.read().strip() or "another process"
+            raise StageError(f"{final}: another bridger process is writing it ({holder}); wait for it "
+                             f"to finish or stop it") from None
+        handle.seek(0)
+        handle.truncate()
+        handle.write(f"pid {os.getpid()} since {time.strftime('%Y-%m-%d %H:%M:%S')}\n")
+        handle.flush()
+        for stale in stale_temporaries(final):
+            shutil.rmtree(stale, ignore_errors=True)
+        yield
+    finally:
+        handle.close()          # releases the lock; the (empty) lock file may stay
+
+
+def check_writable(folder: str | Path) -> None:
+    """Fail before any compute when outputs could not be written into `folder`."""
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = folder / f".bridger-write-test-{uuid.uuid4().hex[:8]}"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as exc:
+        raise StageError(f"{folder}: cannot write there ({exc.strerror})") from None
 
 
 def out_path(out: str | Path) -> Path:
@@ -120,6 +188,31 @@ def source_code_inputs(source) -> dict[str, Path]:
         files += [Path(f).resolve() for f in getattr(source, "code_files", ())]
         source = getattr(source, "base", None)
     return {f"source_code/{f.name}": f for f in dict.fromkeys(files) if f.is_file()}
+
+
+def source_inputs(ref: str, source) -> dict[str, Path]:
+    """Files the source's samples depend on, for the manifest: what the source names in an
+    `inputs` attribute ({name: path}), else the weights a cvae:RUN or dapg:PATH ref points at."""
+    if source is None:
+        return {}
+    code = source_code_inputs(source)
+    named = getattr(source, "inputs", None)
+    if isinstance(named, dict):
+        return {**code, **{f"source.{k}": Path(v) for k, v in named.items()}}
+    from pipeline.sources.cvae import WEIGHTS_FILE as CVAE_WEIGHTS  # noqa: PLC0415
+    from pipeline.sources.degrade import split_ref  # noqa: PLC0415
+
+    base, _ = split_ref(ref)                     # drop "+noise=..." / "+blend=..." suffixes
+    kind, _, arg = base.partition(":")
+    path = None
+    if kind == "cvae" and arg:
+        for run in (runs_dir() / arg, Path(arg)):
+            if (run / CVAE_WEIGHTS).is_file():
+                path = run / CVAE_WEIGHTS
+                break
+    elif kind == "dapg" and arg:
+        path = Path(arg.partition("?")[0])
+    return {**code, **({"source": path} if path is not None and path.is_file() else {})}
 
 
 def make_manifest(stage: str, config: dict, inputs: dict[str, str | Path] | None = None,

@@ -58,7 +58,7 @@ from stages import report as report_stage
 from stages import train as train_stage
 from stages.parallel import Job, default_workers, run_jobs
 from stages.common import (StageError, atomic_dir, datasets_dir, make_manifest, manifest_is_current, out_path,
-                           runs_dir, write_json)
+                           runs_dir, source_inputs, write_json)
 
 TASK = "adroit-door"
 SETTINGS = ("door-scripted", "door-human", "adroit-expert")
@@ -407,7 +407,7 @@ def train_is_current(tcfg: train_stage.TrainRunConfig) -> bool:
     spec = train_stage._window(tcfg)
     data = train_stage._load_data(folder, meta, tcfg, spec)
     ref, source = train_stage._source(tcfg, meta, spec, data, torch.device("cpu"))
-    inputs = {"steps": folder / TABLE_FILE, **train_stage.source_inputs(ref, source)}
+    inputs = {"steps": folder / TABLE_FILE, **source_inputs(ref, source)}
     from stages.common import sha256_file  # noqa: PLC0415
 
     identity = {**tcfg.identity(), "source": ref, "dataset": str(folder.resolve()),

@@ -39,7 +39,7 @@ from pipeline.envs.registry import TASKS, get_task
 from pipeline.rollout import (EpisodeResult, NonFiniteAction, Window, episode_key, policy_chunk_fn, rollout,
                               source_chunk_fn, window_from_dict)
 from stages.common import (StageError, atomic_dir, datasets_dir, make_manifest, manifest_is_current, out_path,
-                           runs_dir, source_code_inputs, write_json)
+                           output_lock, runs_dir, source_inputs, write_json)
 
 COLUMNS = ("task", "method", "source", "interpolant", "steps", "seed", "episode", "success", "subtasks",
            "return", "length", "roughness", "time_per_chunk_ms")
@@ -242,10 +242,7 @@ def resolve(cfg: EvalConfig, device: torch.device) -> Target:
     ctx = SourceContext(task.name, task.obs_dim, task.action_dim, window.obs_horizon, window.pred_horizon,
                         normalizer, runs_dir())
     source = GaussianSource(ctx) if cfg.target == "gaussian" else _make_source(cfg.target, ctx)
-    path = Path(cfg.target.partition(":")[2].split("?")[0])
-    if kind == "dapg" and path.is_file():
-        inputs["policy"] = path
-    inputs.update(source_code_inputs(source))
+    inputs.update(source_inputs(cfg.target, source))   # its code, and a cvae:RUN's or dapg:PATH's weights
     return Target("source", task, SOURCE_METHOD, cfg.target, "", window, normalizer, (0,), source=source,
                   inputs=inputs, data_kind=data_kind(meta), dataset=dataset)
 
@@ -301,7 +298,7 @@ def _resolve_run(cfg: EvalConfig, folder: Path, device: torch.device) -> Target:
                 meta = _read_meta(candidate)
                 break
     inputs = {name: folder / name for name in ("model.safetensors", "config.json", "normalizer.json")}
-    inputs.update(source_code_inputs(source))
+    inputs.update(source_inputs(ref, source))           # the source's code and weights: a0 comes from it
     return Target("run", task, method, ref, _interpolant_label(policy.cfg), window, loaded.normalizer,
                   cfg.steps, run_dir=folder, policy=policy, source=source, inputs=inputs,
                   data_kind=conf.get("data_kind") or data_kind(meta), dataset=conf.get("dataset"))
@@ -327,6 +324,12 @@ def check_config(cfg: EvalConfig) -> None:
             raise StageError(f"--{name}: must be at least 1 (got {getattr(cfg, name)})")
     if not cfg.seeds:
         raise StageError("--seeds: give at least one seed, e.g. --seeds 0,1,2")
+    if min(cfg.seeds) < 0:
+        raise StageError(f"--seeds: seeds must be >= 0 (got {min(cfg.seeds)})")
+    for option, values in (("--seeds", cfg.seeds), ("--steps", cfg.steps)):
+        if len(set(values)) != len(values):
+            raise StageError(f"{option}: {','.join(map(str, values))} repeats a value (each would give the same "
+                             f"rows twice)")
     if cfg.episodes > 10000:
         raise StageError(f"--episodes: at most 10000 per seed (episode keys are seed * 10000 + e), got {cfg.episodes}")
     if cfg.rerun_episodes < 0 or cfg.camera_every < 0:
@@ -416,7 +419,7 @@ def _run(cfg: EvalConfig, device: torch.device, progress, t_start: float) -> Pat
             progress(res, counts["done"], total, counts["succ"])
 
     rows = []
-    with atomic_dir(final, overwrite=cfg.overwrite) as tmp:
+    with output_lock(final), atomic_dir(final, overwrite=cfg.overwrite) as tmp:
         rec, n_logged = _rerun_setup(cfg, target, tmp) if cfg.rerun else (None, 0)
         envs = [task.make(episode_key(cfg.seeds[0], i)) for i in range(min(cfg.envs, cfg.episodes))]
         try:

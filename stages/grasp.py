@@ -181,7 +181,7 @@ def resolve(cfg, device: torch.device) -> GraspTarget:
         ref = (conf.get("source") or "gaussian") if policy.cfg.uses_source else "gaussian"
         source = _make_source(ref, meta, loaded.normalizer)
         inputs = {n: folder / n for n in ("model.safetensors", "config.json", "normalizer.json")}
-        from stages.train import source_inputs  # noqa: PLC0415
+        from stages.common import source_inputs  # noqa: PLC0415
 
         inputs.update({"dataset_steps": ds / "steps.parquet", **source_inputs(ref, source)})
         return GraspTarget("run", policy.cfg.method, ref, _interpolant_label(policy.cfg), tuple(cfg.steps),
@@ -197,7 +197,7 @@ def resolve(cfg, device: torch.device) -> GraspTarget:
     meta = _meta(ds)
     normalizer = grasp_normalizer(meta)
     source = _make_source(cfg.target, meta, normalizer)
-    from stages.train import source_inputs  # noqa: PLC0415  (code and a cvae:RUN's weights)
+    from stages.common import source_inputs  # noqa: PLC0415  (code and a cvae:RUN's weights)
 
     inputs = {"dataset_steps": ds / "steps.parquet", "dataset_meta": ds / "meta.json",
               **source_inputs(cfg.target, source)}

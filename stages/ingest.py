@@ -6,7 +6,7 @@ input raises StageError naming the file and the problem, and leaves nothing behi
 """
 from __future__ import annotations
 
-import re
+import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -20,7 +20,8 @@ from pipeline.data.dataset import build_meta, write_dataset
 from pipeline.data.steps import DataError, Steps
 from pipeline.envs.registry import TASKS, Task, get_task, task_for_env_id
 from pipeline.sources.dapg import DapgPolicy
-from stages.common import StageError, atomic_dir, datasets_dir, make_manifest, sha256_file, write_json
+from stages.common import (StageError, atomic_dir, check_name, datasets_dir, make_manifest, output_lock, sha256_file,
+                           write_json)
 
 SOURCE_KINDS = ("dapg", "minari", "d4rl", "rollout")
 LICENSES = {
@@ -30,7 +31,6 @@ LICENSES = {
     "rollout": "generated here by rolling out the policy; the policy's license applies "
                "(hand_dapg policies: Apache-2.0)",
 }
-_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 
 
 @dataclass
@@ -86,6 +86,8 @@ def _check_dims(steps: Steps, task: Task, where: str) -> None:
 
 def _file_provenance(kind: str, path: str) -> dict:
     p = Path(path)
+    if p.is_dir():
+        raise StageError(f"{p}: is a folder; {kind}: takes a file")
     if not p.is_file():
         raise StageError(f"{p}: no such file")
     return {"source": kind, "path": str(p.resolve()), "sha256": sha256_file(p)}
@@ -134,7 +136,7 @@ def _build(cfg: IngestConfig, progress) -> tuple[Steps, dict]:
     data, prov = _read_source(kind, where, cfg, progress)
     task = _task(cfg.task) or _task(where if kind == "rollout" else None) or \
         _guess_task(kind, where, data.env_id)
-    fps = cfg.fps or (task.fps if task else 100.0)
+    fps = cfg.fps if cfg.fps is not None else (task.fps if task else 100.0)
     steps = Steps.from_episodes(data.episodes, fps, where=where)
     if task:
         _check_dims(steps, task, where)
@@ -159,15 +161,23 @@ def run(cfg: IngestConfig, progress: Callable[[str, int | None], Callable[[int],
 
     `progress(description, total)` returns a callback advanced as work is done.
     """
-    if not _NAME.match(cfg.name):
-        raise StageError(f"--name {cfg.name!r}: use letters, digits, '.', '_' and '-'")
+    check_name("--name", cfg.name)
+    if cfg.fps is not None and not (math.isfinite(cfg.fps) and cfg.fps > 0):
+        raise StageError(f"--fps {cfg.fps}: must be a finite number > 0")
+    if cfg.action_noise is not None and not (math.isfinite(cfg.action_noise) and cfg.action_noise >= 0):
+        raise StageError(f"--action-noise {cfg.action_noise}: must be a finite number >= 0")
     final = datasets_dir() / cfg.name
     if final.exists() and not cfg.overwrite:
         raise StageError(f"{final}: already exists (pass --overwrite to replace it)")
     progress = progress or (lambda _desc, _total: (lambda _n: None))
     t0 = time.perf_counter()
+    with output_lock(final):
+        return _run(cfg, final, progress, t0)
+
+
+def _run(cfg: IngestConfig, final: Path, progress, t0: float) -> Path:
     try:
-        steps, meta = _build(cfg, progress("collecting", cfg.episodes))
+        steps, meta = _build(cfg, progress("collecting", cfg.episodes if cfg.source.startswith("rollout:") else None))
         with atomic_dir(final, overwrite=cfg.overwrite) as tmp:
             write_dataset(tmp, steps, meta, progress=progress("writing", len(steps)))
             inputs = _manifest_inputs(meta["provenance"])

@@ -30,6 +30,7 @@ rounding of the gradient average). Only rank 0 writes files.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import shutil
@@ -54,15 +55,12 @@ from pipeline.grasp.model import grasp_windows, is_grasp
 from pipeline.nets import NETS as NET_KINDS
 from pipeline.nets import build_net, count_params
 from pipeline.sources.base import Source, SourceContext, make_source
-from pipeline.sources.cvae import WEIGHTS_FILE as CVAE_WEIGHTS
-from pipeline.sources.degrade import split_ref
 from pipeline.training import BatchOrder, NonFiniteLoss, TrainConfig, Trainer, seed_for
-from stages.common import (StageError, atomic_dir, make_manifest, manifest_is_current, runs_dir, sha256_file,
-                           source_code_inputs, write_json)
+from stages.common import (StageError, atomic_dir, check_name, check_writable, make_manifest, manifest_is_current,
+                           output_lock, runs_dir, sha256_file, source_inputs, write_json)
 from stages.datasets import dataset_folder
 
 NETS = ("unet", "mlp", "pointnet")  # pointnet: grasp datasets (PointNet encoder + MLP)
-_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 # options that change how a run is carried out, not what it computes
 RUNTIME_FIELDS = ("device", "threads", "checkpoint_every", "resume", "overwrite")
 STATE_FILE = Path("resume") / "state.safetensors"
@@ -308,28 +306,6 @@ def _source(cfg: TrainRunConfig, meta: dict, spec: WindowSpec, data: WindowDatas
     return ref, source
 
 
-def source_inputs(ref: str, source: Source | None) -> dict[str, Path]:
-    """Files the source's samples depend on, for the manifest: what the source names in an
-    `inputs` attribute ({name: path}), else the weights a cvae:RUN or dapg:PATH ref points at."""
-    if source is None:
-        return {}
-    code = source_code_inputs(source)
-    named = getattr(source, "inputs", None)
-    if isinstance(named, dict):
-        return {**code, **{f"source.{k}": Path(v) for k, v in named.items()}}
-    base, _ = split_ref(ref)                     # drop "+noise=..." / "+blend=..." suffixes
-    kind, _, arg = base.partition(":")
-    path = None
-    if kind == "cvae" and arg:
-        for run in (runs_dir() / arg, Path(arg)):
-            if (run / CVAE_WEIGHTS).is_file():
-                path = run / CVAE_WEIGHTS
-                break
-    elif kind == "dapg" and arg:
-        path = Path(arg.partition("?")[0])
-    return {**code, **({"source": path} if path is not None and path.is_file() else {})}
-
-
 def default_name(cfg: TrainRunConfig, dataset_name: str) -> str:
     parts = [dataset_name, cfg.method]
     if cfg.method == "bridger" and cfg.velocity != PolicyConfig.velocity:
@@ -404,10 +380,9 @@ def train_and_save(cfg: TrainRunConfig, progress: Progress | None = None) -> Tra
     net_kwargs = _net_kwargs(cfg, meta, spec, pcfg.heads)
     _check_net(cfg, net_kwargs)
     device = resolve_device(cfg.device, dist)
-    name = cfg.out or default_name(cfg, folder.name)
-    if not _NAME.match(name):
-        raise StageError(f"--out {name!r}: use letters, digits, '.', '_' and '-'")
+    name = check_name("--out", cfg.out or default_name(cfg, folder.name))
     final, partial = runs_dir() / name, runs_dir() / f".{name}.partial"
+    check_writable(runs_dir())
     if final.exists() and not (cfg.overwrite or cfg.resume):
         raise StageError(f"{final}: already exists (pass --overwrite to replace it)")
     data = _load_data(folder, meta, cfg, spec)
@@ -438,7 +413,8 @@ def train_and_save(cfg: TrainRunConfig, progress: Progress | None = None) -> Tra
     plan = Plan(cfg, dist, device, folder, meta, pcfg, tcfg, spec, net_kwargs, data, ref, source, inputs,
                 identity, final, partial, state)
     try:
-        return _run(plan, progress)
+        with output_lock(final) if dist.main else contextlib.nullcontext():
+            return _run(plan, progress)
     finally:
         if own_group:
             torch.distributed.destroy_process_group()

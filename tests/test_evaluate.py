@@ -357,3 +357,33 @@ def test_kitchen_recording_has_the_subtask_key_points(workdirs):
     assert {f"{base}/{e}" for e in ("gripper", "palm_path", "microwave", "kettle", "light_switch",
                                     "slide_cabinet")} <= ents
     assert _rrd_index_values(rrd, f"{base}/gripper", "env_step") == set(range(280))   # one per env step
+
+
+@pytest.mark.slow
+def test_bare_cvae_evaluation_follows_the_cvae_weights(workdirs):
+    """A bare `cvae:RUN` evaluation's manifest hashes the CVAE's weights: after the CVAE is
+    refitted in place the old evaluation is no longer current (it used to be skipped as
+    current, with stale results): without --overwrite it is refused, with it redone."""
+    from pipeline.data.dataset import build_meta, write_dataset
+    from pipeline.data.steps import Episode, Steps
+
+    ds, runs = workdirs
+    rng = np.random.default_rng(0)
+    eps = [Episode.build(rng.normal(size=(20, OBS)), rng.uniform(-1, 1, size=(20, ACT))) for _ in range(3)]
+    steps = Steps.from_episodes(eps, fps=10)
+    (ds / "door-tiny").mkdir()
+    write_dataset(ds / "door-tiny", steps, build_meta(steps, "door-tiny", 10, {"source": "test"}, task="adroit-door"))
+    fit = ["fit-source", "door-tiny", "--hidden", "16", "--latent-dim", "2", "--batch-size", "8",
+           "--obs-horizon", "2", "--pred-horizon", "8", "--action-horizon", "4", "--device", "cpu", "--out", "c"]
+    assert invoke(*fit, "--steps", "3").exit_code == 0
+    ev = ("evaluate", "cvae:c", "--task", "adroit-door", "--dataset", "door-tiny", "--episodes", 1, "--seeds", "0",
+          "--envs", 1, "--obs-horizon", 2, "--pred-horizon", 8, "--action-horizon", 4, "--out", "e")
+    assert invoke(*ev).exit_code == 0
+    manifest = json.loads((runs / "e" / "manifest.json").read_text())
+    assert manifest["inputs"]["source"]["path"].endswith("c/cvae.safetensors")
+    assert invoke(*fit, "--steps", "4", "--overwrite").exit_code == 0
+    stale = invoke(*ev)
+    assert stale.exit_code == 2 and "already exists" in stale.output, stale.output
+    assert invoke(*ev, "--overwrite").exit_code == 0
+    redone = json.loads((runs / "e" / "manifest.json").read_text())
+    assert redone["inputs"]["source"]["sha256"] != manifest["inputs"]["source"]["sha256"]

@@ -1,0 +1,131 @@
+"""Odd and hostile inputs to the CLI: each is exit 2 with a message naming the option or the
+file, no traceback, and nothing half-written; two writers of one output cannot race."""
+from __future__ import annotations
+
+import os
+import pickle
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from stages.common import output_lock
+from tests.cli import invoke
+from tests.test_train import MLP, SHORT, write_tiny_dataset
+
+
+def _demos(tmp_path, n=2, t=6):
+    rng = np.random.default_rng(0)
+    path = tmp_path / "door-v0_demos.pickle"
+    path.write_bytes(pickle.dumps([{"observations": rng.normal(size=(t, 39)), "actions": rng.normal(size=(t, 28)),
+                                    "rewards": rng.normal(size=t)} for _ in range(n)], protocol=3))
+    return path
+
+
+def _fails(result, says: str) -> None:
+    text = " ".join(result.output.split())
+    assert result.exit_code == 2, result.output
+    assert says in text and "Traceback" not in result.output, result.output
+
+
+@pytest.mark.parametrize("name, says", [("abc\n", "--name 'abc\\n'"), ("x" * 300, "up to 100"),
+                                        ("-x", "starting with a letter or digit")])
+def test_bad_dataset_names(tmp_path, workdirs, name, says):
+    _fails(invoke("ingest", f"dapg:{_demos(tmp_path)}", "--name", name), says)
+    assert list(workdirs[0].iterdir()) == []
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--fps", "-1"], "--fps -1.0: must be a finite number > 0"),
+    (["--fps", "nan"], "--fps nan: must be a finite number > 0"),
+    (["--fps", "0"], "--fps 0.0: must be a finite number > 0"),
+])
+def test_bad_fps(tmp_path, workdirs, args, says):
+    _fails(invoke("ingest", f"dapg:{_demos(tmp_path)}", "--name", "x", *args), says)
+
+
+def test_negative_action_noise(workdirs, shared_data):
+    policy = shared_data / "adroit" / "dapg_policies" / "door-v0.pickle"
+    _fails(invoke("ingest", "rollout:adroit-door", "--policy", f"dapg:{policy}", "--episodes", "1",
+                  "--action-noise", "-1", "--name", "x"), "--action-noise -1.0: must be a finite number >= 0")
+
+
+def test_dapg_folder_is_named_as_a_folder(tmp_path, workdirs):
+    _fails(invoke("ingest", f"dapg:{tmp_path}", "--name", "x"), f"{tmp_path}: is a folder; dapg: takes a file")
+
+
+@pytest.mark.parametrize("env", ["BRIDGER_RUNS", "BRIDGER_DATASETS"])
+def test_roots_that_are_files(tmp_path, workdirs, monkeypatch, env):
+    write_tiny_dataset(workdirs[0])
+    afile = tmp_path / "afile"
+    afile.write_text("")
+    monkeypatch.setenv(env, str(afile))
+    _fails(invoke("train", "tiny", *MLP, *SHORT, "--steps", "1", "--batch-size", "8"), f"{env}={afile}: is a file")
+
+
+def test_unwritable_runs_folder_fails_before_training(workdirs, monkeypatch):
+    """/sys refuses new folders even to root: the run fails at once, not after training."""
+    write_tiny_dataset(workdirs[0])
+    monkeypatch.setenv("BRIDGER_RUNS", "/sys/bridger-runs")
+    _fails(invoke("train", "tiny", *MLP, *SHORT, "--steps", "1", "--batch-size", "8"),
+           "/sys/bridger-runs: cannot write there")
+
+
+@pytest.mark.parametrize("args, says", [(["--seeds", "-1"], "--seeds: seeds must be >= 0"),
+                                        (["--seeds", "0,0"], "--seeds: 0,0 repeats a value"),
+                                        (["--steps", "2,2"], "--steps: 2,2 repeats a value")])
+def test_bad_evaluation_seeds_and_steps(workdirs, args, says):
+    from tests.test_evaluate import tiny_run
+    tiny_run(workdirs[1] / "tiny")
+    _fails(invoke("evaluate", "tiny", "--episodes", "1", "--envs", "1", *args), says)
+
+
+def test_a_second_writer_of_one_output_fails_at_once(workdirs):
+    """While one process holds the output lock of runs/r, a second `bridger train --out r`
+    exits 2 at once naming the holder, and trains nothing."""
+    ds, runs = workdirs
+    write_tiny_dataset(ds)
+    with output_lock(runs / "r"):
+        res = invoke("train", "tiny", *MLP, *SHORT, "--steps", "1", "--batch-size", "8", "--out", "r")
+    _fails(res, "another bridger process is writing it (pid")
+    assert not (runs / "r").exists()
+    ok = invoke("train", "tiny", *MLP, *SHORT, "--steps", "1", "--batch-size", "8", "--out", "r")
+    assert ok.exit_code == 0, ok.output
+
+
+def test_the_lock_is_held_across_processes_and_stale_temporaries_go(tmp_path):
+    """The lock is an OS file lock (a separate process sees it), and the next writer removes
+    the temporary folders a killed writer left."""
+    final = tmp_path / "out"
+    (tmp_path / ".out.tmp-deadbeef").mkdir()
+    (tmp_path / ".out.old-cafef00d").mkdir()
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import sys, time; sys.path.insert(0, %r)\n"
+        "from stages.common import output_lock\n"
+        "with output_lock(%r):\n    print('held', flush=True); time.sleep(30)\n") % (os.getcwd(), str(final))],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        from stages.common import StageError
+        with pytest.raises(StageError, match=f"pid {holder.pid}"):
+            with output_lock(final):
+                pass
+    finally:
+        holder.kill()
+        holder.wait()
+    with output_lock(final):
+        assert not list(tmp_path.glob(".out.tmp-*")) and not list(tmp_path.glob(".out.old-*"))
+
+
+def test_atomic_rename_refuses_a_folder_that_appeared_meanwhile(tmp_path):
+    from pipeline.atomic import atomic_dir
+    final = tmp_path / "d"
+    with pytest.raises(FileExistsError):
+        with atomic_dir(final) as tmp:
+            (tmp / "a").write_text("mine")
+            final.mkdir()
+            (final / "b").write_text("theirs")
+    assert sorted(p.name for p in final.iterdir()) == ["b"]
+    assert [p.name for p in tmp_path.iterdir()] == ["d"]
