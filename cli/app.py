@@ -4,11 +4,14 @@ Each module under `cli/` adds its commands to `app`; `main` imports them all.
 """
 from __future__ import annotations
 
+import errno
 import functools
 import importlib
 import importlib.util
 import os
+import signal
 import sys
+import threading
 
 import typer
 
@@ -29,14 +32,37 @@ class App(typer.Typer):
             def run(*a, **kw):
                 from stages.common import StageError  # noqa: PLC0415
 
+                previous = _exit_on_sigterm()
                 try:
                     return fn(*a, **kw)
                 except StageError as exc:
                     print(f"Error: {exc}", file=sys.stderr)
                     raise typer.Exit(exc.exit_code) from None
+                except OSError as exc:
+                    if exc.errno not in _FILESYSTEM_ERRORS:
+                        raise
+                    where = f"{exc.filename}: " if exc.filename else ""
+                    print(f"Error: {where}{exc.strerror or exc} (nothing half-written was left)", file=sys.stderr)
+                    raise typer.Exit(2) from None
+                finally:
+                    if previous is not None:
+                        signal.signal(signal.SIGTERM, previous)
             register(run)
             return fn
         return decorator
+
+
+# a full disk, a quota, a read-only or forbidden folder: the user's to fix, not a bug
+_FILESYSTEM_ERRORS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM}
+
+
+def _exit_on_sigterm():
+    """SIGTERM raises SystemExit(143) in the main thread, so that every `finally` and every
+    atomic writer's clean-up runs (Python's default would end the process on the spot,
+    leaving temporary folders behind). Returns the previous handler, None off the main thread."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    return signal.signal(signal.SIGTERM, lambda _sig, _frame: sys.exit(143))
 
 
 app = App(

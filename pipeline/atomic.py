@@ -10,6 +10,27 @@ from pathlib import Path
 from typing import Callable, Iterator
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def atomic_file(path: str | Path, write: Callable[[Path], object]) -> None:
+    """`write(tmp)` a file under a temporary name beside `path`, then rename it into place. The
+    file gets the usual mode (0666 less the umask), not the 0600 that some writers (safetensors)
+    give their files, so another user can read a run that is shared with them."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+    try:
+        write(tmp)
+        os.chmod(tmp, 0o666 & ~_umask())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
 def stale_temporaries(final: str | Path) -> list[Path]:
     """The temporary and replaced folders an interrupted `atomic_dir` of `final` left behind."""
     final = Path(final)

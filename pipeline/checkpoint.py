@@ -15,8 +15,6 @@ needs (step counts, history, config) in its header, so one atomic rename commits
 from __future__ import annotations
 
 import json
-import os
-import uuid
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -25,6 +23,7 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
+from pipeline.atomic import atomic_file
 from pipeline.bridge.policy import Policy, PolicyConfig
 from pipeline.data.normalize import Normalizer
 from pipeline.nets import build_net
@@ -34,19 +33,7 @@ class CheckpointError(ValueError):
     """A run folder that cannot be loaded; the message names the file."""
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def _atomic(path: Path, write) -> None:
-    """Write through a temporary name and rename; the file gets the usual mode (0666 less the
-    umask), not the 0600 that some writers (safetensors) give their files."""
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    write(tmp)
-    os.chmod(tmp, 0o666 & ~_umask())
-    os.replace(tmp, path)
+_atomic = atomic_file
 
 
 def net_spec(net: torch.nn.Module) -> dict:

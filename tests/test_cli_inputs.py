@@ -129,3 +129,36 @@ def test_atomic_rename_refuses_a_folder_that_appeared_meanwhile(tmp_path):
             (final / "b").write_text("theirs")
     assert sorted(p.name for p in final.iterdir()) == ["b"]
     assert [p.name for p in tmp_path.iterdir()] == ["d"]
+
+
+def test_a_full_disk_is_a_clean_error(tmp_path, workdirs, monkeypatch):
+    import errno
+
+    from stages import ingest
+
+    def full(folder, *a, **kw):
+        (folder / "episodes.mcap").write_bytes(b"partial")
+        raise OSError(errno.ENOSPC, "No space left on device", str(folder / "steps.parquet"))
+    monkeypatch.setattr(ingest, "write_dataset", full)
+    _fails(invoke("ingest", f"dapg:{_demos(tmp_path)}", "--name", "x"), "steps.parquet: No space left on device")
+    assert [p.name for p in workdirs[0].iterdir() if not p.name.endswith(".lock")] == []
+
+
+@pytest.mark.slow
+def test_sigterm_during_evaluate_leaves_no_temporary_folder(workdirs):
+    from tests.test_evaluate import tiny_run
+    tiny_run(workdirs[1] / "tiny")
+    env = {**os.environ, "BRIDGER_RUNS": str(workdirs[1]), "BRIDGER_DATASETS": str(workdirs[0])}
+    bridger = os.path.join(os.path.dirname(sys.executable), "bridger")
+    proc = subprocess.Popen([bridger, "evaluate", "tiny", "--steps", "1", "--episodes", "200", "--seeds", "0",
+                             "--envs", "2"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    tmp = workdirs[1] / "tiny"
+    deadline = time.time() + 120
+    while not list(tmp.glob(".eval.tmp-*")) and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    assert list(tmp.glob(".eval.tmp-*")), "the evaluation never started writing"
+    time.sleep(3)   # past the env's imports (a signal inside gymnasium's import guard becomes its own error)
+    proc.terminate()
+    code = proc.wait(timeout=60)
+    assert code == 143, proc.stderr.read()[-3000:]
+    assert not list(tmp.glob(".eval.tmp-*")) and not (tmp / "eval").exists()

@@ -24,8 +24,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import uuid
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Callable
@@ -37,6 +35,7 @@ import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 from torch import Tensor
 
+from pipeline.atomic import atomic_file
 from pipeline.checkpoint import CheckpointError
 from pipeline.data.normalize import Normalizer
 from pipeline.data.windows import WindowDataset
@@ -249,10 +248,7 @@ def reconstruction_error(model: Cvae, dataset: WindowDataset, n: int = 1024,
 
 # --- the run folder ------------------------------------------------------------------------
 
-def _atomic(path: Path, write) -> None:
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    write(tmp)
-    os.replace(tmp, path)
+_atomic = atomic_file
 
 
 def save_cvae(folder: str | Path, model: Cvae, normalizer: Normalizer, config: dict | None = None) -> None:
