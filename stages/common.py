@@ -74,22 +74,11 @@ def output_lock(final: str | Path) -> Iterator[None]:
     """Hold an exclusive lock on the output `final` for the whole run: a second writer of the
     same name fails at once (exit 2, naming the process that holds it). With the lock held, the
     temporary folders an interrupted writer of `final` left behind are removed: no live writer
-    can own them."""
+    can own them. The lock is a file `.NAME.lock` beside `final`, removed on release."""
     final = Path(final)
+    lock_path = final.parent / f".{final.name}.lock"
+    handle = _acquire(lock_path, final)
     try:
-        final.parent.mkdir(parents=True, exist_ok=True)
-        lock_path = final.parent / f".{final.name}.lock"
-        handle = open(lock_path, "a+")
-    except OSError as exc:
-        raise StageError(f"{final.parent}: cannot write there ({exc.strerror})") from None
-    try:
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            handle.seek(0)
-            holder = handle.read().strip() or "another process"
-            raise StageError(f"{final}: another bridger process is writing it ({holder}); wait for it "
-                             f"to finish or stop it") from None
         handle.seek(0)
         handle.truncate()
         handle.write(f"pid {os.getpid()} since {time.strftime('%Y-%m-%d %H:%M:%S')}\n")
@@ -98,7 +87,34 @@ def output_lock(final: str | Path) -> Iterator[None]:
             shutil.rmtree(stale, ignore_errors=True)
         yield
     finally:
-        handle.close()          # releases the lock; the (empty) lock file may stay
+        lock_path.unlink(missing_ok=True)   # while still held: a later writer makes a new one
+        handle.close()
+
+
+def _acquire(lock_path: Path, final: Path):
+    """Open and lock `lock_path`; retried when the file was replaced between the open and the
+    lock (its holder released it and removed it), so two writers never hold two files."""
+    while True:
+        try:
+            lock_path.parent.mkdir(parents=True, exist_ok=True)
+            handle = open(lock_path, "a+")
+        except OSError as exc:
+            raise StageError(f"{lock_path.parent}: cannot write there ({exc.strerror})") from None
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            holder = handle.read().strip() or "another process"
+            handle.close()
+            raise StageError(f"{final}: another bridger process is writing it ({holder}); wait for it "
+                             f"to finish or stop it") from None
+        try:
+            same = os.stat(lock_path).st_ino == os.fstat(handle.fileno()).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            return handle
+        handle.close()
 
 
 def check_writable(folder: str | Path) -> None:

@@ -142,19 +142,42 @@ class Model:
     """One trained column of the table."""
 
     method: str                             # bridger | residual | ddim
-    source: str | None                      # cvae | heuristic | gaussian | None (ddim)
+    source: str | None                      # cvae | heuristic | gaussian [+noise=S] | None (ddim)
     interpolant: str = "power"              # bridger: power (m = 3) | linear
 
     def name(self, prefix: str) -> str:
         if self.method == "ddim":
             return f"{prefix}-ddim"
         interp = f"-{self.interpolant}" if self.method == "bridger" else ""
-        return f"{prefix}-{self.method}{interp}-{self.source}"
+        return f"{prefix}-{self.method}{interp}-{slug(self.source)}"
+
+    def source_ref(self, cvae_run: str) -> str | None:
+        """The source ref the model trains from: "cvae" names the setting's CVAE run."""
+        return None if self.source is None else source_ref(self.source, cvae_run)
+
+
+def source_ref(source: str, cvae_run: str) -> str:
+    """"cvae+noise=1" -> "cvae:RUN+noise=1"; other sources are refs already."""
+    base, plus, suffix = source.partition("+")
+    return (f"cvae:{cvae_run}" if base == "cvae" else base) + plus + suffix
+
+
+def slug(source: str) -> str:
+    """A source for run and folder names: "heuristic+noise=1" -> "heuristic-noise1"."""
+    return source.replace("+", "-").replace("=", "")
+
+
+# The scripted door demonstrations are multi-modal (two grasp modes, random timing), and a
+# deterministic source (the heuristic) or a near-deterministic one (the CVAE) carries no
+# spread for BRIDGeR's deterministic transport to turn into the target's modes: trained from
+# the plain sources, BRIDGeR stayed at 0.20-0.27 success while DDIM reached 0.68; from the
+# same sources with N(0, 1) noise added it reached 0.47-0.60 (README, "Main job").
+SPREAD = "+noise=1"
 
 
 MODELS = {
-    "door-scripted": (Model("bridger", "cvae"), Model("bridger", "heuristic"), Model("bridger", "gaussian"),
-                      Model("ddim", None)),
+    "door-scripted": (Model("bridger", "cvae" + SPREAD), Model("bridger", "heuristic" + SPREAD),
+                      Model("bridger", "gaussian"), Model("ddim", None)),
     "door-human": (Model("bridger", "cvae"), Model("bridger", "heuristic"), Model("bridger", "gaussian"),
                    Model("bridger", "cvae", "linear"), Model("bridger", "heuristic", "linear"),
                    Model("bridger", "gaussian", "linear"), Model("residual", "cvae"),
@@ -162,7 +185,8 @@ MODELS = {
     "adroit-expert": (Model("bridger", "cvae"), Model("bridger", "heuristic"), Model("bridger", "gaussian"),
                       Model("bridger", "cvae", "linear"), Model("residual", "cvae"), Model("ddim", None)),
 }
-BARE_SOURCES = ("cvae", "heuristic", "gaussian")
+BARE_SOURCES = {setting: ("cvae", "heuristic", "gaussian") for setting in SETTINGS}
+BARE_SOURCES["door-scripted"] += ("cvae" + SPREAD, "heuristic" + SPREAD)
 
 
 @dataclass
@@ -214,7 +238,11 @@ def tasks_of(cfg: DemoConfig) -> tuple[str, ...]:
 
 def models_for(setting: str, task: str) -> tuple["Model", ...]:
     """The setting's columns, less the heuristic where the task has none."""
-    return tuple(m for m in MODELS[setting] if m.source != "heuristic" or task in HEURISTIC_TASKS)
+    return tuple(m for m in MODELS[setting] if not _is_heuristic(m.source) or task in HEURISTIC_TASKS)
+
+
+def _is_heuristic(source: str | None) -> bool:
+    return source is not None and source.partition("+")[0] == "heuristic"
 
 
 def budget_of(cfg: DemoConfig) -> Budget:
@@ -380,7 +408,7 @@ def fit_cvae(dataset: str, name: str, b: Budget, device: str, threads: int | Non
 # ---- 3. training ---------------------------------------------------------------------------------
 def train_config(m: Model, dataset: str, cvae_run: str, name: str, b: Budget, cfg: DemoConfig,
                  seed: int = 0) -> train_stage.TrainRunConfig:
-    source = None if m.source is None else (f"cvae:{cvae_run}" if m.source == "cvae" else m.source)
+    source = m.source_ref(cvae_run)
     return train_stage.TrainRunConfig(
         dataset=dataset, method=m.method, source=source, interpolant=m.interpolant, power=3,
         gamma_scale=cfg.gamma_scale, eps_scale=cfg.eps_scale, sampler=cfg.sampler, velocity=cfg.velocity,
@@ -527,7 +555,9 @@ def headline(stats: list[dict], ks: tuple[int, ...]) -> tuple[str, list[dict]]:
     for task in tasks:
         for k in (k for k in ks if k <= 5):
             ddim = by.get((task, "ddim", "gaussian", "", k))
-            for src in ("cvae", "heuristic"):
+            informative = sorted({s["source"] for s in stats if s["task"] == task and s["method"] == "bridger"
+                                  and s["source"].partition("+")[0] in ("cvae", "heuristic")})
+            for src in informative:
                 br = by.get((task, "bridger", src, "power3", k))
                 if ddim is None or br is None:
                     continue
@@ -543,7 +573,7 @@ def headline(stats: list[dict], ks: tuple[int, ...]) -> tuple[str, list[dict]]:
     beat = [r for r in rows if r["beat"]]
     lost = [r for r in rows if r["lost"]]
     where = (lambda r: f"{r['task'].removeprefix('adroit-')} ") if len(tasks) > 1 else (lambda r: "")
-    detail = "; ".join(f"{where(r)}{'CVAE' if r['source'] == 'cvae' else 'heuristic'} K={r['K']} {_outcome(r)}: "
+    detail = "; ".join(f"{where(r)}{report_stage.source_label(r['source'])} K={r['K']} {_outcome(r)}: "
                        f"{r['bridger']:.2f} vs DDIM {r['ddim']:.2f} ({r['counts']}; difference {r['diff']:+.2f} ± {r['se_diff']:.2f})"
                        for r in rows)
     n = rows[0]["episodes"]
@@ -584,7 +614,7 @@ def write_report(folder: Path, cfg: DemoConfig, b: Budget, df: pl.DataFrame, sta
               "| task | column | K | episodes | successes | rate | mean ± std (seeds) | SE(seeds) | SE(binomial) |",
               "|---|---|---|---|---|---|---|---|---|"]
     for s in stats:
-        label = "Source / " + report_stage._SOURCE_LABEL.get(s["source"], s["source"]) if s["method"] == "source" \
+        label = "Source / " + report_stage.source_label(s["source"]) if s["method"] == "source" \
             else _label(s["method"], s["source"], s["interpolant"])
         se_seeds = "n/a (1 seed)" if s["se_seeds"] is None else f"{s['se_seeds']:.3f}"
         lines.append(f"| {s['task']} | {label} | {s['K']} | {s['episodes']} | {s['successes']} | {s['rate']:.3f} | "
@@ -669,17 +699,17 @@ def run(cfg: DemoConfig, log: Log | None = None, start: Start | None = None) -> 
         runs_all[task] = runs
         ecfgs = {f"evaluate {folder.name}": evaluate_stage.EvalConfig(target=str(folder), steps=b.steps, **common)
                  for folder in runs.values()}
-        for src in BARE_SOURCES:
-            if src == "heuristic" and task not in HEURISTIC_TASKS:
+        for src in BARE_SOURCES[cfg.setting]:
+            if _is_heuristic(src) and task not in HEURISTIC_TASKS:
                 continue
-            ref = f"cvae:{cvae_name}" if src == "cvae" else src
-            name = f"{tprefix}-eval-{src}"
+            ref = source_ref(src, cvae_name)
+            name = f"{tprefix}-eval-{slug(src)}"
             ecfgs[f"evaluate {name}"] = evaluate_stage.EvalConfig(
                 target=ref, task=task, dataset=dataset.name, out=name, obs_horizon=b.obs_horizon,
                 pred_horizon=b.pred_horizon, action_horizon=b.action_horizon, **common)
         evals += evaluate_all(ecfgs, workers, skipped, walls, log, start)
     rerun_k = max([k for k in b.steps if k <= 5] or [min(b.steps)])
-    rerun_run = runs_all[tasks[0]][Model("bridger", "cvae")]
+    rerun_run = runs_all[tasks[0]][next(m for m in MODELS[cfg.setting] if m.method == "bridger")]
     rcfg = evaluate_stage.EvalConfig(target=str(rerun_run), steps=(rerun_k,), episodes=b.rerun_episodes,
                                      seeds=(b.seeds[0],), envs=b.rerun_episodes, rerun=True,
                                      rerun_episodes=b.rerun_episodes, out=f"{prefix}-rerun", device=cfg.device,

@@ -119,18 +119,24 @@ def cells(df: pl.DataFrame) -> pl.DataFrame:
 Column = tuple[str, str, str]  # (method, source kind, interpolant)
 
 
+def source_label(kind: str) -> str:
+    """"cvae" -> "CVAE"; "heuristic+noise=1" -> "Heuristic + noise 1" (a degraded source)."""
+    base, *mods = kind.split("+")
+    return " + ".join([_SOURCE_LABEL.get(base, base), *(m.replace("=", " ") for m in mods)])
+
+
 def _column_label(col: Column) -> str:
     method, src, interp = col
     parts = [_METHOD_LABEL.get(method, method)]
     if method != "ddim":
-        parts.append(_SOURCE_LABEL.get(src, src))
+        parts.append(source_label(src))
     if interp:
         parts.append(interp[0].upper() + interp[1:])
     return " / ".join(parts)
 
 
 def _column_key(col: Column):
-    return (_METHOD_ORDER.get(col[0], 9), _SOURCE_ORDER.get(col[1], 5), col[1], col[2])
+    return (_METHOD_ORDER.get(col[0], 9), _SOURCE_ORDER.get(col[1].partition("+")[0], 5), col[1], col[2])
 
 
 def task_grid(c: pl.DataFrame, task: str) -> tuple[list[Column], list[int], dict]:

@@ -29,6 +29,8 @@ def _table(md: str) -> tuple[list[str], dict[tuple[str, int], tuple[float, float
             break
         k = int(parts[0][2:])
         for label, text in zip(labels, parts[1:]):
+            if text == "-":          # a bare source's column holds only K = 0
+                continue
             m = CELL.match(text)
             assert m, f"cell {label} K={k} is {text!r}, not a number"
             cells[(label, k)] = (float(m.group(1)), float(m.group(2)))
@@ -43,23 +45,26 @@ def _label(method: str, source: str, interpolant: str) -> str:
 
 def _expected(eval_folders: list[Path]) -> dict[tuple[str, int], float]:
     """(column label, K) -> mean over seeds of the per-seed success rate, from episodes.parquet;
-    the bare sources' K = 0 go to every column built on that source."""
+    a bare source's K = 0 goes to every column built on that source, or to a column of its own."""
+    from stages.evaluate import source_kind
+
     df = pl.concat([pl.read_parquet(f / "episodes.parquet") for f in eval_folders])
-    kind = {r: r.partition(":")[0] for r in df["source"].unique().to_list()}
+    kind = {r: source_kind(r) for r in df["source"].unique().to_list()}
     df = df.with_columns(pl.col("source").replace_strict(kind, return_dtype=pl.Utf8).alias("kind"))
     per_seed = df.group_by(["method", "kind", "interpolant", "steps", "seed"]).agg(
         pl.col("success").cast(pl.Float64).mean().alias("s"))
     cells = per_seed.group_by(["method", "kind", "interpolant", "steps"]).agg(pl.col("s").mean())
-    out, bare = {}, {}
+    result, bare, built_on = {}, {}, {}
     for r in cells.iter_rows(named=True):
         if r["method"] == "source":
             bare[r["kind"]] = r["s"]
         else:
-            out[(_label(r["method"], r["kind"], r["interpolant"]), r["steps"]), r["kind"]] = r["s"]
-    result = {key: v for (key, _), v in out.items()}
-    for (key, src), _ in out.items():
-        if src in bare:
-            result[(key[0], 0)] = bare[src]
+            label = _label(r["method"], r["kind"], r["interpolant"])
+            result[(label, r["steps"])] = r["s"]
+            built_on.setdefault(r["kind"], set()).add(label)
+    for src, value in bare.items():
+        for label in built_on.get(src) or {_label("source", src, "")}:
+            result[(label, 0)] = value
     return result
 
 
@@ -88,9 +93,11 @@ def test_tiny_demo_end_to_end_then_skipped(workdirs, monkeypatch, relative):
     evals = [Path(v["path"]).parent for v in manifest["inputs"].values()]
     want = _expected(evals)
     labels, cells = _table(table.read_text())
-    assert set(labels) == {"BRIDGeR / CVAE / Power3", "BRIDGeR / Heuristic / Power3",
-                           "BRIDGeR / Gaussian / Power3", "DDIM"}
-    assert set(cells) == {(label, k) for label in labels for k in (0, 1, 2)}
+    models = {"BRIDGeR / CVAE + noise 1 / Power3", "BRIDGeR / Heuristic + noise 1 / Power3",
+              "BRIDGeR / Gaussian / Power3", "DDIM"}
+    bare = {"Source / CVAE", "Source / Heuristic"}      # the plain sources the spread ones come from: K = 0 only
+    assert set(labels) == models | bare
+    assert set(cells) == {(label, k) for label in models for k in (0, 1, 2)} | {(label, 0) for label in bare}
     assert set(cells) == set(want)
     for key, (mean, _std) in cells.items():
         assert mean == pytest.approx(round(want[key], 2), abs=0.005), key

@@ -271,8 +271,7 @@ def test_split_ref():
 def test_source_arguments_are_checked(bimodal):
     """A kind that takes no argument refuses one (it used to be ignored); one that needs it says so."""
     _, norm = bimodal
-    for ref, says in (("gaussian:foo", "takes no argument"), ("heuristic:x", "takes no argument"),
-                      ("gaussian:", "takes no argument"), ("cvae", "needs an argument, cvae:RUN"),
+    for ref, says in (("gaussian:foo", "takes no argument"), ("gaussian:", "takes no argument"), ("cvae", "needs an argument, cvae:RUN"),
                       ("dapg:", "needs an argument, dapg:PATH")):
         with pytest.raises(ValueError, match=says):
             make_source(ref, ctx_for(norm))

@@ -58,7 +58,8 @@ SOURCE_KINDS: dict[str, Callable[[str, SourceContext], Source]] = {
 }
 
 
-SOURCE_ARGS = {"cvae": "RUN", "dapg": "PATH"}   # the kinds that take ":ARG"; the others take none
+SOURCE_ARGS = {"cvae": "RUN", "dapg": "PATH"}   # built-in kinds that need ":ARG"
+NO_ARGS = ("gaussian", "grasp-heuristic")        # ... and those that take none (heuristic:NOISE is optional)
 
 
 def make_source(ref: str, ctx: SourceContext) -> Source:
@@ -72,7 +73,7 @@ def make_source(ref: str, ctx: SourceContext) -> Source:
         raise ValueError(f"source: unknown kind {kind!r} in {ref!r}; known: {', '.join(sorted(SOURCE_KINDS))}")
     if kind in SOURCE_ARGS and not arg:
         raise ValueError(f"source {ref!r}: {kind} needs an argument, {kind}:{SOURCE_ARGS[kind]}")
-    if kind not in SOURCE_ARGS and (arg or base_ref.endswith(":")):
+    if kind in NO_ARGS and (arg or base_ref.endswith(":")):
         raise ValueError(f"source {ref!r}: {kind} takes no argument (got {arg!r})")
     source = SOURCE_KINDS[kind](arg, ctx)
     return degrade(source, mods, ctx, ref) if mods else source
