@@ -19,10 +19,10 @@ os.environ.setdefault("RERUN_ANALYTICS", "false")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 class App(typer.Typer):
-    """typer.Typer whose commands turn a StageError (bad input, named file or option) into
-    "Error: ..." on stderr and exit code 2, with no traceback. (The error type is our own:
-    typer vendors click, so a click exception class from the click package would not be the
-    one typer catches.)"""
+    """typer.Typer whose commands turn a UserError (pipeline/errors.py: bad input, a named file
+    or option) into "Error: ..." on stderr and exit code 2, with no traceback. (The error type
+    is our own: typer vendors click, so a click exception class from the click package would
+    not be the one typer catches.)"""
 
     def command(self, *args, **kwargs):
         register = super().command(*args, **kwargs)
@@ -30,12 +30,12 @@ class App(typer.Typer):
         def decorator(fn):
             @functools.wraps(fn)
             def run(*a, **kw):
-                from stages.common import StageError  # noqa: PLC0415
+                from pipeline.errors import UserError  # noqa: PLC0415
 
                 previous = _exit_on_sigterm()
                 try:
                     return fn(*a, **kw)
-                except StageError as exc:
+                except UserError as exc:
                     print(f"Error: {exc}", file=sys.stderr)
                     raise typer.Exit(exc.exit_code) from None
                 except OSError as exc:

@@ -26,7 +26,7 @@ app.add_typer(datasets_app, name="datasets")
 
 
 @contextlib.contextmanager
-def _progress():
+def progress_bars():
     """A rich progress display; yields `start(description, total) -> advance(n)`."""
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                   TimeElapsedColumn(), console=Console(stderr=True), transient=True) as bar:
@@ -55,7 +55,7 @@ def ingest(
     cfg = ingest_stage.IngestConfig(source=source, name=name, task=task, policy=policy,
                                     episodes=episodes, action_noise=action_noise, seed=seed,
                                     obs_key=obs_key, fps=fps, license=license, overwrite=overwrite)
-    with _progress() as start:
+    with progress_bars() as start:
         folder = ingest_stage.run(cfg, progress=start)
     meta = datasets_stage.show(folder.name)
     console.print(f"wrote {folder}: {meta['num_episodes']} episodes, {meta['num_steps']} steps, "

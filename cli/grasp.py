@@ -38,13 +38,13 @@ def procedural(
 ) -> None:
     """Procedural objects (boxes, cylinders, spheres, mugs, hammers, Ls, dumbbells, tables) with
     antipodal grasps labelled by the MuJoCo grasp test."""
-    from cli.data import _progress
+    from cli.data import progress_bars
     from stages import grasp_data as stage
 
     cfg = stage.GraspDataConfig(kind="procedural", out=out, objects=objects, grasps=grasps, points=points,
                                 seed=seed, unseen=[c for c in unseen.split(",") if c],
                                 test_fraction=test_fraction, overwrite=overwrite)
-    with _progress() as start:
+    with progress_bars() as start:
         folder = stage.run(cfg, progress=start)
     _report(folder)
 
@@ -62,13 +62,13 @@ def acronym(
     overwrite: bool = typer.Option(False, help="replace an existing dataset there"),
 ) -> None:
     """ACRONYM objects: meshes decomposed with CoACD (cached), ACRONYM's own success labels."""
-    from cli.data import _progress
+    from cli.data import progress_bars
     from stages import grasp_data as stage
 
     cfg = stage.GraspDataConfig(kind="acronym", out=out, grasps=grasps, points=points, seed=seed,
                                 files=list(files), meshes=meshes, test_fraction=test_fraction,
                                 retest=retest, overwrite=overwrite, unseen=[])
-    with _progress() as start:
+    with progress_bars() as start:
         folder = stage.run(cfg, progress=start)
     _report(folder)
 

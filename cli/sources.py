@@ -50,7 +50,7 @@ def fit_source(
             bar.update(task, completed=step + 1, loss=f"{row['loss']:.4f}")
 
         result = stage.run(cfg, progress=progress)
-    from stages.common import runs_dir  # noqa: PLC0415
+    from pipeline.store import runs_dir  # noqa: PLC0415
 
     in_runs = result.folder.resolve().parent == runs_dir().resolve()
     name = result.folder.name if in_runs else str(result.folder.resolve())

@@ -24,12 +24,13 @@ from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
 from pipeline.atomic import atomic_file
+from pipeline.errors import UserError
 from pipeline.bridge.policy import Policy, PolicyConfig
 from pipeline.data.normalize import Normalizer
 from pipeline.nets import build_net
 
 
-class CheckpointError(ValueError):
+class CheckpointError(UserError):
     """A run folder that cannot be loaded; the message names the file."""
 
 

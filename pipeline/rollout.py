@@ -35,6 +35,7 @@ import torch
 from pipeline.bridge.samplers import StepCallback  # callback(k, t_k, a_k (N, H, A))
 from pipeline.data.normalize import Normalizer
 from pipeline.data.windows import WindowSpec
+from pipeline.errors import UserError
 
 ChunkFn = Callable[[np.ndarray, np.ndarray, "StepCallback | None"], np.ndarray]
 
@@ -179,7 +180,7 @@ class Hooks(RolloutHook):
 
 # --- the rollout ---------------------------------------------------------------------------
 
-class NonFiniteAction(ValueError):
+class NonFiniteAction(UserError):
     """A policy or source returned NaN or ±inf; the rollout stops before stepping any env."""
 
 

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from pipeline.bridge.policy import Policy
+from pipeline.errors import UserError
 from pipeline.nets import EMA
 
 BatchFn = Callable[[int, torch.Generator], tuple]
@@ -55,7 +56,7 @@ class TrainConfig:
         return asdict(self)
 
 
-class NonFiniteLoss(ValueError):
+class NonFiniteLoss(UserError):
     """Training diverged: the loss of `step` was not finite (NaN or ±inf), or the weights were."""
 
     def __init__(self, step: int, loss: float, what: str = "the loss"):

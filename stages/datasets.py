@@ -5,7 +5,8 @@ from pathlib import Path
 
 from pipeline.data.dataset import MCAP_FILE, load_meta, verify_dataset
 from pipeline.data.steps import DataError
-from stages.common import StageError, datasets_dir, runs_dir
+from stages.common import StageError
+from pipeline.store import datasets_dir, runs_dir
 
 
 def dataset_folder(name: str) -> Path:

@@ -29,20 +29,20 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
-import polars as pl
 import torch
 
 from pipeline.bridge.policy import Policy
+from pipeline.sources.ref import source_kind
 from pipeline.checkpoint import CheckpointError, load_run
 from pipeline.data.normalize import MinMax, Normalizer
 from pipeline.envs.registry import TASKS, get_task
-from pipeline.rollout import (EpisodeResult, NonFiniteAction, Window, episode_key, policy_chunk_fn, rollout,
-                              source_chunk_fn, window_from_dict)
-from stages.common import (StageError, atomic_dir, datasets_dir, make_manifest, manifest_is_current, out_path,
-                           output_lock, runs_dir, source_inputs, write_json)
+from pipeline.evaluation import run_episodes, summarize
+from pipeline.rollout import EpisodeResult, NonFiniteAction, Window, window_from_dict
+from stages.common import StageError, atomic_dir
+from pipeline.store import device as resolve_device
+from pipeline.store import find_run, datasets_dir, out_path, output_lock, runs_dir
+from pipeline.manifest import make_manifest, manifest_is_current, source_inputs, write_json
 
-COLUMNS = ("task", "method", "source", "interpolant", "steps", "seed", "episode", "success", "subtasks",
-           "return", "length", "roughness", "time_per_chunk_ms")
 SOURCE_METHOD = "source"          # the method column of a bare-source evaluation
 
 
@@ -97,18 +97,6 @@ class Target:
 
 # --- resolving the target ------------------------------------------------------------------
 
-def pick_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        dev = torch.device(name)
-    except RuntimeError:
-        raise StageError(f"--device: {name!r} is not a torch device (auto, cpu, cuda, cuda:0)") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise StageError(f"--device {name}: CUDA is not available here")
-    return dev
-
-
 def _task(name: str | None):
     if name is None:
         raise StageError("--task: needed for a bare source (known tasks: " + ", ".join(sorted(TASKS)) + ")")
@@ -116,20 +104,6 @@ def _task(name: str | None):
         return get_task(name)
     except KeyError as exc:
         raise StageError(f"--task: {exc.args[0]}") from None
-
-
-def _run_folder(target: str) -> Path | None:
-    for candidate in (Path(target), runs_dir() / target):
-        if candidate.is_dir():
-            return candidate
-    return None
-
-
-def _interpolant_label(policy_cfg) -> str:
-    if policy_cfg.method != "bridger":
-        return ""
-    it = policy_cfg.interpolant
-    return f"power{it.power}" if it.kind == "power" else it.kind
 
 
 def _dataset_folder(name: str) -> Path:
@@ -160,8 +134,7 @@ def _read_meta(folder: Path) -> dict | None:
 
 
 def _make_source(ref: str, ctx):
-    import pipeline.sources  # noqa: F401,PLC0415  (registers every source kind)
-    from pipeline.sources.base import make_source  # noqa: PLC0415
+    from pipeline.sources import make_source  # noqa: PLC0415
 
     try:
         return make_source(ref, ctx)
@@ -169,31 +142,6 @@ def _make_source(ref: str, ctx):
         raise
     except Exception as exc:  # each source kind raises its own (ValueError, DataError, CheckpointError, OSError)
         raise StageError(f"source {ref!r}: {exc}") from None
-
-
-def source_kind(ref: str) -> str:
-    """"cvae:RUN+noise=0.3" -> "cvae+noise=0.3"; "dapg:/x/door-v0.pickle" -> "dapg"."""
-    from pipeline.sources.degrade import split_ref  # noqa: PLC0415
-
-    try:
-        base, mods = split_ref(ref)
-    except ValueError:
-        base, mods = ref, []
-    return base.partition(":")[0] + "".join(f"+{k}={v:g}" for k, v in mods)
-
-
-def _check_steps(method: str, steps: tuple[int, ...], policy=None) -> None:
-    if not steps:
-        raise StageError("--steps: give at least one K, e.g. --steps 1,2,5,10")
-    bad = [k for k in steps if k < 1]
-    if bad:
-        raise StageError(f"--steps: K must be >= 1 for a {method} run (got {bad[0]}); "
-                         "K = 0 is the bare source: evaluate the source itself")
-    if method == "ddim":
-        limit = policy.cfg.ddim.train_steps
-        over = [k for k in steps if k > limit]
-        if over:
-            raise StageError(f"--steps: DDIM takes at most K = {limit} steps (its training steps), got {over[0]}")
 
 
 def _window(cfg: EvalConfig, default: Window) -> Window:
@@ -209,12 +157,11 @@ def resolve(cfg: EvalConfig, device: torch.device) -> Target:
     """Check everything before anything runs; StageError names what is wrong."""
     from pipeline.sources.base import GaussianSource, SourceContext  # noqa: PLC0415
 
-    folder = _run_folder(cfg.target)
+    folder = find_run(cfg.target)
     if folder is not None and (folder / "config.json").is_file():
         return _resolve_run(cfg, folder, device)
     kind = cfg.target.partition(":")[0].partition("+")[0]
-    import pipeline.sources  # noqa: F401,PLC0415
-    from pipeline.sources.base import SOURCE_KINDS  # noqa: PLC0415
+    from pipeline.sources import SOURCE_KINDS  # noqa: PLC0415
 
     if kind not in SOURCE_KINDS:
         if folder is not None:
@@ -280,7 +227,10 @@ def _resolve_run(cfg: EvalConfig, folder: Path, device: torch.device) -> Target:
             policy = Policy(replace(policy.cfg, sampler=cfg.sampler), policy.net)
         except ValueError as exc:
             raise StageError(f"--sampler {cfg.sampler}: {folder}: {exc}") from None
-    _check_steps(method, cfg.steps, policy)
+    try:
+        policy.cfg.check_steps(cfg.steps)
+    except ValueError as exc:
+        raise StageError(str(exc)) from None
     ctx = SourceContext(task.name, task.obs_dim, task.action_dim, window.obs_horizon, window.pred_horizon,
                         loaded.normalizer, runs_dir())
     if policy.cfg.uses_source:
@@ -299,7 +249,7 @@ def _resolve_run(cfg: EvalConfig, folder: Path, device: torch.device) -> Target:
                 break
     inputs = {name: folder / name for name in ("model.safetensors", "config.json", "normalizer.json")}
     inputs.update(source_inputs(ref, source))           # the source's code and weights: a0 comes from it
-    return Target("run", task, method, ref, _interpolant_label(policy.cfg), window, loaded.normalizer,
+    return Target("run", task, method, ref, policy.cfg.interpolant_label, window, loaded.normalizer,
                   cfg.steps, run_dir=folder, policy=policy, source=source, inputs=inputs,
                   data_kind=conf.get("data_kind") or data_kind(meta), dataset=conf.get("dataset"))
 
@@ -310,12 +260,12 @@ def _slug(ref: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.=+-]+", "-", f"{kind}-{stem}" if stem else kind).strip("-")
 
 
-def out_folder(cfg: EvalConfig, target: Target) -> Path:
+def out_folder(cfg: EvalConfig) -> Path:
+    """Where `run(cfg)` writes: --out, else RUN/eval for a run, else $BRIDGER_RUNS/eval-SOURCE."""
     if cfg.out:
         return out_path(cfg.out)
-    if target.kind == "run":
-        return target.run_dir / "eval"
-    return runs_dir() / f"eval-{_slug(target.source_ref)}"
+    folder = find_run(cfg.target)
+    return folder / "eval" if folder is not None else runs_dir() / f"eval-{_slug(cfg.target)}"
 
 
 def check_config(cfg: EvalConfig) -> None:
@@ -338,38 +288,6 @@ def check_config(cfg: EvalConfig) -> None:
 
 # --- running -------------------------------------------------------------------------------
 
-def _rerun_setup(cfg: EvalConfig, target: Target, tmp: Path):
-    from pipeline.viz_rollout import new_rrd, rollout_blueprint  # noqa: PLC0415
-
-    rec = new_rrd("bridger_eval", tmp / "rollouts.rrd")
-    n = min(cfg.rerun_episodes, cfg.episodes)
-    paths = {f"K{k} ep{e}": f"/eval/K{k}/seed{cfg.seeds[0]}/ep{e}" for k in target.steps for e in range(n)}
-    if paths:
-        rec.send_blueprint(rollout_blueprint(paths, camera=cfg.camera_every > 0))
-    return rec, n
-
-
-def summarize(df: pl.DataFrame, metric: str) -> dict:
-    """Per K: mean ± std over seeds of the per-seed success (and sub-task) means, and means of
-    return, roughness, length and time per chunk over all episodes."""
-    out = {}
-    for (k,), g in sorted(df.group_by(["steps"]), key=lambda x: x[0][0]):
-        per_seed = g.group_by("seed").agg(pl.col("success").cast(pl.Float64).mean().alias("s"),
-                                          pl.col("subtasks").cast(pl.Float64).mean().alias("n")).sort("seed")
-        s, n = per_seed["s"].to_numpy(), per_seed["n"].to_numpy()
-        out[str(k)] = {
-            "success_mean": float(s.mean()), "success_std": float(s.std()),
-            "subtasks_mean": float(n.mean()), "subtasks_std": float(n.std()),
-            "per_seed_success": s.tolist(), "per_seed_subtasks": n.tolist(),
-            "score_mean": float((n if metric == "subtasks" else s).mean()),
-            "score_std": float((n if metric == "subtasks" else s).std()),
-            "return_mean": float(g["return"].mean()), "roughness_mean": float(g["roughness"].mean()),
-            "length_mean": float(g["length"].mean()), "time_per_chunk_ms": float(g["time_per_chunk_ms"].mean()),
-            "episodes": g.height,
-        }
-    return out
-
-
 def run(cfg: EvalConfig, progress: Callable[[EpisodeResult, int, int, int], None] | None = None) -> Path:
     """Evaluate; `progress(result, done, total, successes)` after every episode. A grasp run
     or `task="grasp"` goes to stages/grasp.py (which calls progress(None, done, total, rate))."""
@@ -387,7 +305,7 @@ def _with_threads(cfg: EvalConfig, fn):
     """fn(device) with torch's intra-op threads at cfg.torch_threads, by default one on CPU:
     the batches are small, and on a loaded machine OpenMP's barriers make a 2-thread
     LayerNorm of a (3, 32) tensor take ~17 ms instead of ~7 us."""
-    device = pick_device(cfg.device)
+    device = resolve_device(cfg.device)
     previous = torch.get_num_threads()
     torch.set_num_threads(cfg.torch_threads or (1 if device.type == "cpu" else previous))
     try:
@@ -401,7 +319,7 @@ def _run(cfg: EvalConfig, device: torch.device, progress, t_start: float) -> Pat
     if cfg.sampler is not None and target.kind == "source":
         raise StageError(f"--sampler {cfg.sampler}: a bare source ({cfg.target}) has no sampler; "
                          f"--sampler chooses a BRIDGeR run's")
-    final = out_folder(cfg, target)
+    final = out_folder(cfg)
     ignored = ("overwrite", "grasps", "splits")   # grasps/splits: task grasp only (stages/grasp.py)
     resolved = {**{k: v for k, v in asdict(cfg).items() if k not in ignored}, "steps": list(target.steps),
                 "device": str(device), "window": asdict(target.window), "method": target.method,
@@ -418,37 +336,13 @@ def _run(cfg: EvalConfig, device: torch.device, progress, t_start: float) -> Pat
         if progress is not None:
             progress(res, counts["done"], total, counts["succ"])
 
-    rows = []
     with output_lock(final), atomic_dir(final, overwrite=cfg.overwrite) as tmp:
-        rec, n_logged = _rerun_setup(cfg, target, tmp) if cfg.rerun else (None, 0)
-        envs = [task.make(episode_key(cfg.seeds[0], i)) for i in range(min(cfg.envs, cfg.episodes))]
         try:
-            for k in target.steps:
-                for seed in cfg.seeds:
-                    keys = [episode_key(seed, e) for e in range(cfg.episodes)]
-                    if target.kind == "run":
-                        chunk_fn = policy_chunk_fn(target.policy, target.source, k, device)
-                    else:
-                        chunk_fn = source_chunk_fn(target.source, device)
-                    hook = None
-                    if rec is not None and seed == cfg.seeds[0] and n_logged:
-                        from pipeline.viz_rollout import RerunRolloutHook  # noqa: PLC0415
-                        hook = RerunRolloutHook(rec, {episode_key(seed, e): f"/eval/K{k}/seed{seed}/ep{e}"
-                                                      for e in range(n_logged)}, task.action_dim, cfg.camera_every)
-                    try:
-                        results = rollout(task, envs, chunk_fn, target.normalizer, target.window, keys,
-                                          hook=hook, on_episode=on_episode)
-                    except NonFiniteAction as exc:
-                        raise StageError(f"{target.run_dir or target.source_ref} at K = {k}, seed {seed}: {exc}; "
-                                         f"no evaluation was written") from None
-                    rows += [_row(target, k, seed, e, r) for e, r in enumerate(results)]
-        finally:
-            for env in envs:
-                env.close()
-            if rec is not None:
-                from pipeline.viz_rollout import close_rrd  # noqa: PLC0415
-                close_rrd(rec)
-        df = pl.DataFrame(rows, schema=_SCHEMA, orient="row")
+            df = run_episodes(target, target.steps, cfg.seeds, cfg.episodes,
+                              cfg.envs, device, tmp / "rollouts.rrd" if cfg.rerun else None,
+                              min(cfg.rerun_episodes, cfg.episodes), cfg.camera_every, on_episode)
+        except NonFiniteAction as exc:
+            raise StageError(f"{target.run_dir or target.source_ref}: {exc}; no evaluation was written") from None
         df.write_parquet(tmp / "episodes.parquet")
         metric = getattr(task, "metric", "success")
         summary = {
@@ -467,13 +361,3 @@ def _run(cfg: EvalConfig, device: torch.device, progress, t_start: float) -> Pat
     return final
 
 
-_SCHEMA = {"task": pl.Utf8, "method": pl.Utf8, "source": pl.Utf8, "interpolant": pl.Utf8, "steps": pl.Int64,
-           "seed": pl.Int64, "episode": pl.Int64, "success": pl.Boolean, "subtasks": pl.Int64,
-           "return": pl.Float64, "length": pl.Int64, "roughness": pl.Float64, "time_per_chunk_ms": pl.Float64}
-assert tuple(_SCHEMA) == COLUMNS
-
-
-def _row(target: Target, k: int, seed: int, episode: int, r: EpisodeResult) -> tuple:
-    return (target.task.name, target.method, target.source_ref, target.interpolant, int(k), int(seed), int(episode),
-            bool(r.success), int(r.subtasks), float(r.ret), int(r.length), float(r.roughness),
-            float(r.time_per_chunk_ms))

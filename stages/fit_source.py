@@ -26,7 +26,9 @@ from pipeline.envs.registry import TASKS
 from pipeline.grasp.model import GRASP_WINDOW, grasp_windows, is_grasp
 from pipeline.nets import count_params
 from pipeline.sources.cvae import CvaeTrainConfig, fit_cvae, reconstruction_error, resolve_device, save_cvae
-from stages.common import StageError, atomic_dir, datasets_dir, make_manifest, manifest_is_current, runs_dir, write_json
+from stages.common import StageError, atomic_dir
+from pipeline.store import datasets_dir, runs_dir
+from pipeline.manifest import make_manifest, manifest_is_current, write_json
 
 STAGE = "fit-source"
 FIT_KINDS = ("cvae",)

@@ -27,7 +27,6 @@ Output folder (default RUN/eval, or $BRIDGER_RUNS/eval-grasp-SOURCE), written at
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 import re
 import time
@@ -37,27 +36,15 @@ import numpy as np
 import polars as pl
 import torch
 
-from pipeline.grasp.model import GRASP_TASK, GRASP_WINDOW, actions_to_poses, grasp_normalizer, points_to_obs
-from pipeline.grasp.se3 import emd
+from pipeline.grasp.evaluation import (RRD_FILE, SCHEMA, SPLITS, GraspRrd, GraspTarget, generate, score,
+                                       summarize)
+from pipeline.grasp.model import GRASP_TASK, grasp_normalizer
 from pipeline.training import seed_for
-from stages.common import (StageError, atomic_dir, datasets_dir, make_manifest, manifest_is_current, out_path,
-                           runs_dir, write_json)
+from stages.common import StageError, atomic_dir
+from pipeline.store import device as resolve_device
+from pipeline.store import datasets_dir, out_path, runs_dir
+from pipeline.manifest import make_manifest, manifest_is_current, write_json
 
-SPLITS = ("train", "test", "unseen")
-COLUMNS = ("task", "method", "source", "interpolant", "steps", "seed", "object", "category", "split",
-           "success_rate", "emd", "collided", "grasps", "time_per_batch_ms")
-_SCHEMA = {"task": pl.Utf8, "method": pl.Utf8, "source": pl.Utf8, "interpolant": pl.Utf8, "steps": pl.Int64,
-           "seed": pl.Int64, "object": pl.Utf8, "category": pl.Utf8, "split": pl.Utf8,
-           "success_rate": pl.Float64, "emd": pl.Float64, "collided": pl.Float64, "grasps": pl.Int64,
-           "time_per_batch_ms": pl.Float64}
-RRD_FILE = "grasps.rrd"
-
-
-# ---- training ------------------------------------------------------------------------------------
-def grasp_train_config(cfg):
-    """A TrainRunConfig for a grasp dataset: horizons 1/1/1 and the "pointnet" net."""
-    return dataclasses.replace(cfg, obs_horizon=GRASP_WINDOW.obs_horizon, pred_horizon=GRASP_WINDOW.pred_horizon,
-                               action_horizon=GRASP_WINDOW.action_horizon, net="pointnet")
 
 
 # ---- data access (pipeline/grasp/dataset.py, imported when a grasp task runs) --------------------
@@ -124,26 +111,8 @@ def wants_grasp(cfg) -> bool:
     return False
 
 
-# ---- the target ------------------------------------------------------------------------------------
-@dataclasses.dataclass
-class GraspTarget:
-    kind: str                      # "run" | "source"
-    method: str
-    source_ref: str
-    interpolant: str
-    steps: tuple[int, ...]
-    normalizer: object
-    dataset: Path
-    meta: dict
-    source: object
-    policy: object = None
-    run_dir: Path | None = None
-    inputs: dict = dataclasses.field(default_factory=dict)
-
-
 def _make_source(ref: str, meta: dict, normalizer):
-    import pipeline.sources  # noqa: F401,PLC0415
-    from pipeline.sources.base import GaussianSource, SourceContext, make_source  # noqa: PLC0415
+    from pipeline.sources import GaussianSource, SourceContext, make_source  # noqa: PLC0415
 
     ctx = SourceContext(GRASP_TASK, meta["obs_dim"], meta["action_dim"], 1, 1, normalizer, runs_dir())
     if ref == "gaussian":
@@ -157,8 +126,6 @@ def _make_source(ref: str, meta: dict, normalizer):
 
 
 def resolve(cfg, device: torch.device) -> GraspTarget:
-    from stages.evaluate import _check_steps, _interpolant_label  # noqa: PLC0415
-
     folder = None
     for candidate in (Path(cfg.target), runs_dir() / cfg.target):
         if (candidate / "config.json").is_file():
@@ -177,17 +144,19 @@ def resolve(cfg, device: torch.device) -> GraspTarget:
             raise StageError(f"{folder / 'config.json'}: obs/action dims {conf.get('obs_dim')}/"
                              f"{conf.get('action_dim')} differ from {ds}'s {meta['obs_dim']}/{meta['action_dim']}")
         policy = loaded.policy
-        _check_steps(policy.cfg.method, cfg.steps, policy)
+        try:
+            policy.cfg.check_steps(cfg.steps)
+        except ValueError as exc:
+            raise StageError(str(exc)) from None
         ref = (conf.get("source") or "gaussian") if policy.cfg.uses_source else "gaussian"
         source = _make_source(ref, meta, loaded.normalizer)
         inputs = {n: folder / n for n in ("model.safetensors", "config.json", "normalizer.json")}
-        from stages.common import source_inputs  # noqa: PLC0415
+        from pipeline.manifest import source_inputs  # noqa: PLC0415
 
         inputs.update({"dataset_steps": ds / "steps.parquet", **source_inputs(ref, source)})
-        return GraspTarget("run", policy.cfg.method, ref, _interpolant_label(policy.cfg), tuple(cfg.steps),
+        return GraspTarget("run", policy.cfg.method, ref, policy.cfg.interpolant_label, tuple(cfg.steps),
                            loaded.normalizer, ds, meta, source, policy, folder, inputs)
-    import pipeline.sources  # noqa: F401,PLC0415
-    from pipeline.sources.base import SOURCE_KINDS  # noqa: PLC0415
+    from pipeline.sources import SOURCE_KINDS  # noqa: PLC0415
 
     kind = cfg.target.partition(":")[0].partition("+")[0]
     if kind not in SOURCE_KINDS:
@@ -197,7 +166,7 @@ def resolve(cfg, device: torch.device) -> GraspTarget:
     meta = _meta(ds)
     normalizer = grasp_normalizer(meta)
     source = _make_source(cfg.target, meta, normalizer)
-    from stages.common import source_inputs  # noqa: PLC0415  (code and a cvae:RUN's weights)
+    from pipeline.manifest import source_inputs  # noqa: PLC0415  (code and a cvae:RUN's weights)
 
     inputs = {"dataset_steps": ds / "steps.parquet", "dataset_meta": ds / "meta.json",
               **source_inputs(cfg.target, source)}
@@ -217,83 +186,6 @@ def out_folder(cfg, target: GraspTarget) -> Path:
     return runs_dir() / f"eval-grasp-{_slug(target.source_ref)}-{target.dataset.name}"
 
 
-# ---- generating and scoring ------------------------------------------------------------------------
-def generate(target: GraspTarget, points: np.ndarray, n: int, k: int, generator: torch.Generator,
-             device: torch.device, on_step=None) -> tuple[np.ndarray, float]:
-    """n grasps (n, 4, 4) for one cloud (P, 3) at K = k (0: the bare source), and the seconds
-    it took; on_step(i, poses) sees every intermediate set (i = 0 the source's)."""
-    obs = points_to_obs(points, target.normalizer, n, device)          # (n, 1, P·3)
-    callback = None
-    if on_step is not None:
-        def callback(i, t, a):  # noqa: ARG001
-            on_step(i, actions_to_poses(a, target.normalizer))
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-    t0 = time.perf_counter()
-    with torch.no_grad():
-        a0 = target.source.sample(obs, generator)                      # (n, 1, 6)
-        if target.kind == "run":
-            a = target.policy.sample(obs.reshape(n, -1), a0, k, generator, callback)
-        else:
-            a = a0
-            if callback is not None:
-                callback(0, 0.0, a0)
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-    return actions_to_poses(a, target.normalizer), time.perf_counter() - t0
-
-
-def score(poses: np.ndarray, good: np.ndarray, tester, seed: int) -> dict:
-    """Success and collided fractions of `poses` under `tester`, and the EMD to `good`."""
-    res = tester.test(poses)
-    m = min(len(poses), len(good))
-    if m == 0:
-        dist = float("nan")
-    else:
-        ref = good[np.random.default_rng(seed).choice(len(good), m, replace=False)]
-        dist = emd(poses[:m], ref)
-    return {"success_rate": float(np.mean(res.success)), "collided": float(np.mean(res.collided)),
-            "emd": dist}
-
-
-# ---- Rerun ---------------------------------------------------------------------------------------
-# the gripper as two line strips in its own frame (approach +z, fingers ±x, tips at 0.1122 m)
-_GRIPPER = (np.array([[0.0, 0, 0], [0, 0, 0.066]]),
-            np.array([[-0.04, 0, 0.1122], [-0.04, 0, 0.066], [0.04, 0, 0.066], [0.04, 0, 0.1122]]))
-
-
-def gripper_strips(poses: np.ndarray) -> list[np.ndarray]:
-    """Poses (N, 4, 4) -> 2N line strips (points in the object frame), float32."""
-    out = []
-    for T in poses:
-        for strip in _GRIPPER:
-            out.append((strip @ T[:3, :3].T + T[:3, 3]).astype(np.float32))
-    return out
-
-
-class GraspRrd:
-    def __init__(self, path: Path):
-        import rerun as rr  # noqa: PLC0415
-
-        from pipeline.viz_rollout import new_rrd  # noqa: PLC0415
-        self.rr, self.rec = rr, new_rrd("bridger_grasp_eval", path)
-
-    def points(self, obj: str, points: np.ndarray) -> None:
-        self.rec.log(f"/grasp/{obj}/points", self.rr.Points3D(points.astype(np.float32), radii=0.002), static=True)
-
-    def hook(self, obj: str, k: int):
-        def on_step(i: int, poses: np.ndarray) -> None:
-            self.rec.set_time("diffusion_step", sequence=i)
-            self.rec.log(f"/grasp/{obj}/K{k}/grasps", self.rr.LineStrips3D(gripper_strips(poses), radii=0.001))
-            self.rec.log(f"/grasp/{obj}/K{k}/positions", self.rr.Points3D(poses[:, :3, 3].astype(np.float32),
-                                                                          radii=0.003))
-        return on_step
-
-    def close(self) -> None:
-        from pipeline.viz_rollout import close_rrd  # noqa: PLC0415
-        close_rrd(self.rec)
-
-
 # ---- the stage -----------------------------------------------------------------------------------
 def _check(cfg) -> tuple[str, ...]:
     if cfg.grasps < 1:
@@ -309,35 +201,16 @@ def _check(cfg) -> tuple[str, ...]:
     return splits
 
 
-def summarize(df: pl.DataFrame) -> dict:
-    """Per K: overall and per split, mean ± std over seeds of the per-seed means over objects."""
-    def block(g: pl.DataFrame) -> dict:
-        per_seed = g.group_by("seed").agg(pl.col("success_rate").mean().alias("s"), pl.col("emd").mean().alias("e"),
-                                          pl.col("collided").mean().alias("c")).sort("seed")
-        s, e = per_seed["s"].to_numpy(), per_seed["e"].to_numpy()
-        return {"success_mean": float(s.mean()), "success_std": float(s.std()), "emd_mean": float(np.nanmean(e)),
-                "emd_std": float(np.nanstd(e)), "collided_mean": float(per_seed["c"].mean()),
-                "per_seed_success": s.tolist(), "per_seed_emd": e.tolist(), "objects": g["object"].n_unique(),
-                "time_per_batch_ms": float(g["time_per_batch_ms"].mean())}
-    out = {}
-    for (k,), g in sorted(df.group_by(["steps"]), key=lambda x: x[0][0]):
-        out[str(k)] = {**block(g), "by_split": {sp: block(gs) for (sp,), gs in
-                                                sorted(g.group_by(["split"]), key=lambda x: x[0][0])}}
-    return out
-
-
 def evaluate(cfg, progress=None, replace_stale: bool = False) -> Path:
     """The grasp evaluation of `cfg` (a stages.evaluate.EvalConfig); returns the folder.
     progress(done, total, successes_so_far_fraction) after each object batch. An existing
     folder is kept when its manifest is current; otherwise it needs cfg.overwrite, or
     `replace_stale` (the grasp study replaces its own stale evaluations)."""
-    from stages.evaluate import pick_device  # noqa: PLC0415
-
     t_start = time.perf_counter()
     splits = _check(cfg)
     if not cfg.steps:
         raise StageError("--steps: give at least one K, e.g. --steps 1,2,5,10")
-    device = pick_device(cfg.device)
+    device = resolve_device(cfg.device)
     target = resolve(cfg, device)
     data = _data_module()
     try:
@@ -382,7 +255,7 @@ def evaluate(cfg, progress=None, replace_stale: bool = False) -> Path:
         finally:
             if rrd is not None:
                 rrd.close()
-        df = pl.DataFrame(rows, schema=_SCHEMA, orient="row")
+        df = pl.DataFrame(rows, schema=SCHEMA, orient="row")
         df.write_parquet(tmp / "episodes.parquet")
         summary = {"task": GRASP_TASK, "method": target.method, "source": target.source_ref,
                    "source_kind": target.source_ref.partition(":")[0], "interpolant": target.interpolant,

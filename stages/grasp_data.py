@@ -19,7 +19,9 @@ from pipeline.data.steps import DataError
 from pipeline.grasp.acronym import AcronymError
 from pipeline.grasp.decompose import DecompositionError
 from pipeline.grasp.procedural import CATEGORIES, ProceduralError
-from stages.common import StageError, atomic_dir, datasets_dir, make_manifest, write_json
+from stages.common import StageError, atomic_dir
+from pipeline.store import datasets_dir
+from pipeline.manifest import make_manifest, write_json
 
 KINDS = ("procedural", "acronym")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")

@@ -30,7 +30,9 @@ from pathlib import Path
 from typing import Callable
 
 from pipeline.bridge import defaults
-from stages.common import StageError, runs_dir, write_json
+from stages.common import StageError
+from pipeline.store import runs_dir
+from pipeline.manifest import write_json
 
 Log = Callable[[str], None]
 
@@ -154,7 +156,7 @@ def _cvae_current(fcfg) -> bool:
     """Whether the study's CVAE run is current (fit_source would skip it)."""
     from pipeline.data.dataset import META_FILE, TABLE_FILE, load_meta  # noqa: PLC0415
     from stages import fit_source  # noqa: PLC0415
-    from stages.common import manifest_is_current  # noqa: PLC0415
+    from pipeline.manifest import manifest_is_current  # noqa: PLC0415
 
     ds = fit_source.dataset_folder(fcfg.dataset)
     return manifest_is_current(fit_source._out_folder(fcfg, ds), fit_source.STAGE,
@@ -164,7 +166,7 @@ def _cvae_current(fcfg) -> bool:
 
 def _train_cfg(m: Model, b: GraspBudget, cfg: GraspStudyConfig):
     from stages import train as train_stage  # noqa: PLC0415
-    from stages.grasp import grasp_train_config  # noqa: PLC0415
+    from pipeline.grasp.model import grasp_train_config  # noqa: PLC0415
 
     source = None if m.source is None else (f"cvae:{CVAE}" if m.source == "cvae" else m.source)
     return grasp_train_config(train_stage.TrainRunConfig(
@@ -200,10 +202,9 @@ def run(cfg: GraspStudyConfig, log: Log | None = None) -> GraspStudyResult:
             log(f"fit-source: {'current' if res.skipped else 'fitted'} {res.folder.name} "
                 f"({res.figures.get('params', '?')} parameters)")
             from stages import train as train_stage  # noqa: PLC0415
-            from stages.demo import train_is_current  # noqa: PLC0415
             for m in MODELS:
                 tcfg = _train_cfg(m, b, cfg)
-                current = not cfg.overwrite and train_is_current(tcfg)
+                current = not cfg.overwrite and train_stage.is_current(tcfg)
                 if not current:
                     t = time.perf_counter()
                     train_stage.train_and_save(dataclasses.replace(tcfg, overwrite=True))

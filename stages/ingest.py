@@ -20,8 +20,9 @@ from pipeline.data.dataset import build_meta, write_dataset
 from pipeline.data.steps import DataError, Steps
 from pipeline.envs.registry import TASKS, Task, get_task, task_for_env_id
 from pipeline.sources.dapg import DapgPolicy
-from stages.common import (StageError, atomic_dir, check_name, datasets_dir, make_manifest, output_lock, sha256_file,
-                           write_json)
+from stages.common import StageError, atomic_dir
+from pipeline.store import check_name, datasets_dir, output_lock
+from pipeline.manifest import make_manifest, sha256_file, write_json
 
 SOURCE_KINDS = ("dapg", "minari", "d4rl", "rollout")
 LICENSES = {

@@ -11,61 +11,37 @@ The model is conditioned on the flattened normalised observation window
 cond = obs[:, :obs_horizon] (B, obs_horizon·obs_dim); BRIDGeR and the residual policy start
 from a0 = source.sample(obs), DDIM from N(0, I).
 
-Interruption and resume. Until it finishes, a run lives in runs/.NAME.partial/; every
-`checkpoint_every` steps its whole training state is written to
-`.NAME.partial/resume/state.safetensors` (weights, EMA, AdamW moments, torch RNG states, and
-in the header the step, the history and the run config) by one atomic rename, with a
-readable `resume/state.json` and `train.parquet` beside it. `--resume` continues from it.
-Every batch is a function of (seed, step) (pipeline.training.BatchOrder) and so is every
-generator that draws source and noise samples (seed_for(seed, 1, step, shard)), so a run
-killed at any moment and resumed ends with the same weights, bit for bit on the CPU, as an
-uninterrupted one. The finished folder is built beside runs/NAME and renamed into place.
-
-Data parallel. Under torchrun (WORLD_SIZE > 1) each process takes its shards of the same
-global batch: the batch of B windows is cut into world_size × grad_accum micro-batches of
-B/(world_size·grad_accum), shard j with its own generator; DistributedDataParallel averages
-the gradients. The result depends on the number of shards, not on how they are spread over
-processes, so 2 processes with grad_accum 1 equal 1 process with grad_accum 2 (to float
-rounding of the gradient average). Only rank 0 writes files.
+Interruption, resume and data-parallel training under torchrun: pipeline/train_run.py.
 """
 from __future__ import annotations
 
 import contextlib
-import os
-import re
 import shutil
-import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable
 
-import polars as pl
 import torch
 
 from pipeline.bridge.ddim import PREDICTIONS, DDIMConfig
 from pipeline.bridge.losses import VELOCITIES
-from pipeline.bridge.policy import POLICY_METHODS, Policy, PolicyConfig
-from pipeline.bridge.policy import SAMPLERS
+from pipeline.bridge.policy import POLICY_METHODS, SAMPLERS, PolicyConfig
 from pipeline.bridge.schedules import INTERPOLANTS, Interpolant
-from pipeline.checkpoint import CheckpointError, load_train_state, save_run, save_train_state
 from pipeline.data.dataset import TABLE_FILE, load_meta
 from pipeline.data.steps import DataError
 from pipeline.data.windows import WindowDataset, WindowSpec, load_training_data
 from pipeline.grasp.model import grasp_windows, is_grasp
+from pipeline.manifest import manifest_is_current, sha256_file, source_inputs
 from pipeline.nets import NETS as NET_KINDS
-from pipeline.nets import build_net, count_params
-from pipeline.sources.base import Source, SourceContext, make_source
-from pipeline.training import BatchOrder, NonFiniteLoss, TrainConfig, Trainer, seed_for
-from stages.common import (StageError, atomic_dir, check_name, check_writable, make_manifest, manifest_is_current,
-                           output_lock, runs_dir, sha256_file, source_inputs, write_json)
-from stages.datasets import dataset_folder
+from pipeline.sources import Source, SourceContext, make_source
+from pipeline.store import check_name, check_writable, find_dataset, output_lock, runs_dir
+from pipeline.store import device as resolve_device
+from pipeline.train_run import Dist, Plan, Progress, TrainOutcome, dist_from_env, execute, resume_state
+from pipeline.training import TrainConfig
+from stages.common import StageError
 
 NETS = ("unet", "mlp", "pointnet")  # pointnet: grasp datasets (PointNet encoder + MLP)
 # options that change how a run is carried out, not what it computes
 RUNTIME_FIELDS = ("device", "threads", "checkpoint_every", "resume", "overwrite")
-STATE_FILE = Path("resume") / "state.safetensors"
-
-Progress = Callable[[int, int, "dict | None"], None]  # (steps done, total, logged row or None)
 
 
 @dataclass
@@ -119,82 +95,10 @@ class TrainRunConfig:
         return {**d, **dict.fromkeys(unused)}
 
 
-@dataclass(frozen=True)
-class Dist:
-    world: int = 1
-    rank: int = 0
-    local_rank: int = 0
-
-    @property
-    def main(self) -> bool:
-        return self.rank == 0
-
-
-def dist_from_env() -> Dist:
-    """The torchrun process layout (WORLD_SIZE, RANK, LOCAL_RANK), or one process."""
-    return Dist(int(os.environ.get("WORLD_SIZE", "1")), int(os.environ.get("RANK", "0")),
-                int(os.environ.get("LOCAL_RANK", "0")))
-
-
-@dataclass
-class Plan:
-    """Everything `cfg` resolves to, checked before anything is written."""
-
-    cfg: TrainRunConfig
-    dist: Dist
-    device: torch.device
-    folder: Path                 # the dataset
-    meta: dict
-    policy_cfg: PolicyConfig
-    train_cfg: TrainConfig
-    spec: WindowSpec
-    net_kwargs: dict
-    data: WindowDataset
-    source_ref: str
-    source: Source | None
-    inputs: dict[str, Path]      # manifest inputs: the dataset's steps.parquet, the source's weights
-    identity: dict               # the run config that a resume must match
-    final: Path
-    partial: Path
-    state: tuple[dict, dict] | None = None   # an interrupted run's (tensors, meta) to continue
-
-
-@dataclass
-class TrainOutcome:
-    folder: Path
-    policy: Policy               # policy.net: the trained (raw) network
-    ema_net: torch.nn.Module
-    data: WindowDataset
-    source: Source | None
-    history: list[dict] = field(default_factory=list)
-
-
 # ---- resolving the options (every check before anything touches the disk) ----------------------
 def _choice(option: str, value: str, allowed) -> None:
     if value not in allowed:
         raise StageError(f"{option} {value!r}: expected one of {', '.join(allowed)}")
-
-
-def resolve_device(name: str, dist: Dist) -> torch.device:
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name != "cpu" and not re.fullmatch(r"cuda(:\d+)?", name):
-        raise StageError(f"--device {name!r}: expected auto, cpu, cuda or cuda:N")
-    if name.startswith("cuda"):
-        if not torch.cuda.is_available():
-            raise StageError(f"--device {name}: CUDA is not available on this machine")
-        if dist.world > 1:  # one GPU per process
-            return torch.device("cuda", dist.local_rank)
-    return torch.device(name)
-
-
-def _dataset(ref: str) -> Path:
-    path = Path(ref)
-    if (path / "meta.json").is_file():
-        return path
-    if os.sep in ref or ref.startswith("."):
-        raise StageError(f"DATASET {ref}: no dataset folder there (no meta.json)")
-    return dataset_folder(ref)
 
 
 def _policy_config(cfg: TrainRunConfig) -> PolicyConfig:
@@ -306,6 +210,40 @@ def _source(cfg: TrainRunConfig, meta: dict, spec: WindowSpec, data: WindowDatas
     return ref, source
 
 
+def is_current(tcfg: TrainRunConfig) -> bool:
+    """Whether runs/NAME holds a finished run of exactly `tcfg`: its manifest has the identity
+    and input hashes stages.train would write (resolved the way train_and_save resolves them)."""
+    final = runs_dir() / tcfg.out
+    if not (final / "manifest.json").is_file():
+        return False
+    tcfg, folder, meta = _prepare(tcfg)
+    spec = _window(tcfg)
+    data = _load_data(folder, meta, tcfg, spec)
+    ref, source = _source(tcfg, meta, spec, data, torch.device("cpu"))
+    inputs, identity = _inputs_and_identity(tcfg, folder, ref, source)
+    return manifest_is_current(final, "train", identity, inputs)
+
+
+def _prepare(cfg: TrainRunConfig) -> tuple[TrainRunConfig, Path, dict]:
+    """The dataset folder and meta.json of `cfg`, and `cfg` fixed for a grasp dataset (one
+    cloud in, one grasp out, PointNet-conditioned net: stages/grasp.py)."""
+    folder = find_dataset(cfg.dataset)
+    meta = load_meta(folder)
+    if is_grasp(meta):
+        from pipeline.grasp.model import grasp_train_config  # noqa: PLC0415
+        cfg = grasp_train_config(cfg)
+    return cfg, folder, meta
+
+
+def _inputs_and_identity(cfg: TrainRunConfig, folder: Path, ref: str, source) -> tuple[dict, dict]:
+    """The manifest's inputs (the dataset's table, the source's code and weights) and the run's
+    identity: the config that decides the result, with the input hashes in it."""
+    inputs = {"steps": folder / TABLE_FILE, **source_inputs(ref, source)}
+    identity = {**cfg.identity(), "source": ref, "dataset": str(folder.resolve()),
+                "inputs": {k: sha256_file(p) for k, p in inputs.items()}}
+    return inputs, identity
+
+
 def default_name(cfg: TrainRunConfig, dataset_name: str) -> str:
     parts = [dataset_name, cfg.method]
     if cfg.method == "bridger" and cfg.velocity != PolicyConfig.velocity:
@@ -318,47 +256,6 @@ def default_name(cfg: TrainRunConfig, dataset_name: str) -> str:
 
 
 # ---- the run --------------------------------------------------------------------------------------
-def _history_frame(history: list[dict]) -> pl.DataFrame:
-    return pl.DataFrame(history).with_columns(pl.col("step").cast(pl.Int64))
-
-
-def _resume_state(partial: Path, cfg: TrainRunConfig, identity: dict, dist: Dist) -> tuple[dict, dict] | None:
-    """The interrupted run's (tensors, meta) if one may be continued; None to start afresh."""
-    path = partial / STATE_FILE
-    if not path.is_file():
-        if partial.exists() and dist.main:  # killed before its first checkpoint: nothing to keep
-            shutil.rmtree(partial, ignore_errors=True)
-        return None
-    if cfg.overwrite and not cfg.resume:
-        if dist.main:
-            shutil.rmtree(partial, ignore_errors=True)
-        return None
-    try:
-        tensors, meta = load_train_state(path)
-    except CheckpointError as exc:
-        raise StageError(f"{exc}; pass --overwrite to start the run over") from None
-    if not cfg.resume:
-        raise StageError(f"{partial}: an interrupted run of this name stopped at step {meta['trainer']['step']}; "
-                         f"pass --resume to continue it or --overwrite to start over")
-    old = meta["config"]
-    if old != identity:
-        diff = sorted(k for k in set(old) | set(identity) if old.get(k) != identity.get(k))
-        raise StageError(f"--resume: {path} was written with different settings: "
-                         + "; ".join(f"{k} {old.get(k)!r} there, {identity.get(k)!r} now" for k in diff))
-    return tensors, meta
-
-
-def _checkpoint(partial: Path, trainer: Trainer, identity: dict, history: list[dict], wall_s: float) -> None:
-    tensors, trainer_meta = trainer.state()
-    save_train_state(partial / STATE_FILE, tensors,
-                     {"version": 1, "config": identity, "trainer": trainer_meta, "history": history,
-                      "wall_s": wall_s})
-    write_json(partial / STATE_FILE.with_suffix(".json"),
-               {"step": trainer.step, "steps": identity["steps"], "wall_s": wall_s,
-                "note": "a readable summary; state.safetensors (header and tensors) is what --resume reads"})
-    _history_frame(history).write_parquet(partial / "train.parquet")
-
-
 def train_and_save(cfg: TrainRunConfig, progress: Progress | None = None) -> TrainOutcome:
     """Train as `cfg` says and write runs/NAME/ (rank 0); the in-memory result with it."""
     dist = dist_from_env()
@@ -366,20 +263,13 @@ def train_and_save(cfg: TrainRunConfig, progress: Progress | None = None) -> Tra
         if cfg.threads < 1:
             raise StageError(f"--threads must be at least 1 (got {cfg.threads})")
         torch.set_num_threads(cfg.threads)
-    folder = _dataset(cfg.dataset)
-    try:
-        meta = load_meta(folder)
-    except DataError as exc:
-        raise StageError(str(exc)) from None
-    if is_grasp(meta):  # one cloud in, one grasp out, PointNet-conditioned net (stages/grasp.py)
-        from stages.grasp import grasp_train_config  # noqa: PLC0415
-        cfg = grasp_train_config(cfg)
+    cfg, folder, meta = _prepare(cfg)
     pcfg = _policy_config(cfg)
     tcfg = _train_config(cfg, dist)
     spec = _window(cfg)
     net_kwargs = _net_kwargs(cfg, meta, spec, pcfg.heads)
     _check_net(cfg, net_kwargs)
-    device = resolve_device(cfg.device, dist)
+    device = resolve_device(cfg.device, dist.local_rank if dist.world > 1 else None)
     name = check_name("--out", cfg.out or default_name(cfg, folder.name))
     final, partial = runs_dir() / name, runs_dir() / f".{name}.partial"
     check_writable(runs_dir())
@@ -387,9 +277,7 @@ def train_and_save(cfg: TrainRunConfig, progress: Progress | None = None) -> Tra
         raise StageError(f"{final}: already exists (pass --overwrite to replace it)")
     data = _load_data(folder, meta, cfg, spec)
     ref, source = _source(cfg, meta, spec, data, device)
-    inputs = {"steps": folder / TABLE_FILE, **source_inputs(ref, source)}
-    identity = {**cfg.identity(), "source": ref, "dataset": str(folder.resolve()),
-                "inputs": {k: sha256_file(p) for k, p in inputs.items()}}
+    inputs, identity = _inputs_and_identity(cfg, folder, ref, source)
 
     if final.exists() and not cfg.overwrite:
         if cfg.resume and manifest_is_current(final, "train", identity, inputs):
@@ -398,10 +286,7 @@ def train_and_save(cfg: TrainRunConfig, progress: Progress | None = None) -> Tra
             raise StageError(f"{final}: already finished with these settings (nothing to resume); "
                              f"pass --overwrite to train it again")
         raise StageError(f"{final}: already exists (pass --overwrite to replace it)")
-    state = _resume_state(partial, cfg, identity, dist)
-    if dist.main:  # what a run killed while writing its final folder left (stages.common.atomic_dir)
-        for stale in runs_dir().glob(f".{name}.tmp-*"):
-            shutil.rmtree(stale, ignore_errors=True)
+    state = resume_state(partial, cfg, identity, dist)
 
     if dist.world > 1 and not torch.distributed.is_initialized():
         if device.type == "cuda":
@@ -414,127 +299,10 @@ def train_and_save(cfg: TrainRunConfig, progress: Progress | None = None) -> Tra
                 identity, final, partial, state)
     try:
         with output_lock(final) if dist.main else contextlib.nullcontext():
-            return _run(plan, progress)
+            return execute(plan, progress)
     finally:
         if own_group:
             torch.distributed.destroy_process_group()
-
-
-def _run(plan: Plan, progress: Progress | None) -> TrainOutcome:
-    cfg, dist, device, spec, data, source = plan.cfg, plan.dist, plan.device, plan.spec, plan.data, plan.source
-    tcfg = plan.train_cfg
-    t_start = time.perf_counter()
-    torch.manual_seed(cfg.seed)
-    net = build_net(cfg.net, **plan.net_kwargs).to(device)
-    policy = Policy(plan.policy_cfg, net)
-    forward = net
-    if dist.world > 1:
-        forward = torch.nn.parallel.DistributedDataParallel(
-            net, device_ids=[device.index] if device.type == "cuda" else None)
-    trainer = Trainer(policy, tcfg, forward)
-    history, wall_before = [], 0.0
-    if plan.state is not None:
-        tensors, smeta = plan.state
-        trainer.load_state(tensors, smeta["trainer"])
-        history, wall_before = smeta["history"], float(smeta["wall_s"])
-
-    # the data lives on the device; a batch is two gathers there
-    rows = torch.from_numpy(data.rows).to(device)          # (W, H) row indices
-    obs_all = torch.from_numpy(data.obs).to(device)        # (N, O) normalised
-    act_all = torch.from_numpy(data.action).to(device)     # (N, A) normalised
-    order = BatchOrder(len(data), tcfg.batch_size, cfg.seed)
-    micro = tcfg.batch_size // (dist.world * tcfg.grad_accum)
-    gens = [torch.Generator(device=device) for _ in range(tcfg.grad_accum)]
-
-    def micro_batches(step: int):
-        idx = order.indices(step)                          # (B,) the global batch
-        for a in range(tcfg.grad_accum):
-            shard = dist.rank * tcfg.grad_accum + a
-            take = torch.from_numpy(idx[shard * micro:(shard + 1) * micro]).to(device)
-            r = rows[take]                                 # (b, H)
-            obs = obs_all[r[:, :spec.obs_horizon]]         # (b, To, O)
-            a1 = act_all[r]                                # (b, H, A)
-            gen = gens[a].manual_seed(seed_for(cfg.seed, 1, step, shard))
-            with torch.no_grad():
-                a0 = source.sample(obs, gen) if source is not None else None
-            yield a1, obs.reshape(micro, -1), a0, gen
-
-    if progress is not None:
-        progress(trainer.step, tcfg.steps, history[-1] if history else None)
-    t_loop = time.perf_counter()
-    first_step = trainer.step
-    for step in range(trainer.step, tcfg.steps):
-        out = trainer.train_step(micro_batches(step), tcfg.grad_accum)
-        row = None
-        done = step + 1
-        checkpoint = dist.main and done % cfg.checkpoint_every == 0 and done < tcfg.steps
-        if step % tcfg.log_every == 0 or step == tcfg.steps - 1 or checkpoint:
-            _check_finite(trainer, checkpoint or step == tcfg.steps - 1, dist, device)
-        if step % tcfg.log_every == 0 or step == tcfg.steps - 1:
-            row = _log_row(step, out, dist, device, wall_before + time.perf_counter() - t_start)
-            history.append(row)
-        if checkpoint:
-            _checkpoint(plan.partial, trainer, plan.identity, history, wall_before + time.perf_counter() - t_start)
-        if progress is not None:
-            progress(done, tcfg.steps, row)
-    loop_s = time.perf_counter() - t_loop
-    net.eval()
-
-    if dist.main:
-        figures = {"steps": tcfg.steps, "params": count_params(net), "windows": len(data),
-                   "world_size": dist.world, "device": str(device),
-                   "samples_per_s": (tcfg.steps - first_step) * tcfg.batch_size / max(loop_s, 1e-9)}
-        _write_run(plan, policy, trainer, history, figures, wall_before + time.perf_counter() - t_start)
-    return TrainOutcome(plan.final, policy, trainer.ema_net, data, source, history)
-
-
-def _check_finite(trainer: Trainer, weights: bool, dist: Dist, device: torch.device) -> None:
-    """Stop a diverged run before it logs, checkpoints or saves anything non-finite: the last
-    good checkpoint stays for --resume, and no finished run is written. Under torchrun every
-    process stops together (one all-reduce of the flag)."""
-    error = None
-    try:
-        trainer.check_finite(weights)
-    except NonFiniteLoss as exc:
-        error = exc
-    if dist.world > 1:
-        flag = torch.tensor([0 if error is None else 1], device=device)
-        torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
-        if int(flag.item()) and error is None:
-            error = NonFiniteLoss(trainer.step - 1, float("nan"), "another process's loss")
-    if error is not None:
-        raise StageError(f"training stopped: {error}")
-
-
-def _write_run(plan: Plan, policy: Policy, trainer: Trainer, history: list[dict], figures: dict,
-               wall_s: float) -> None:
-    """The finished folder, built beside runs/NAME and renamed into place; then the partial goes."""
-    meta, folder = plan.meta, plan.folder
-    run_config = {
-        "window": asdict(plan.spec), "obs_dim": meta["obs_dim"], "action_dim": meta["action_dim"],
-        "task": meta.get("task"), "env_id": meta.get("env_id"), "dataset": folder.name,
-        "dataset_path": str(folder.resolve()), "source": plan.source_ref,
-        "cond": "pointnet" if is_grasp(meta) else "obs_window_flat",
-        "train": plan.train_cfg.to_dict(), "ema": trainer.ema.schedule if trainer.ema else None,
-        "run": plan.identity,
-    }
-    losses = {k: v for k, v in history[-1].items() if k == "loss" or k.startswith("loss_")}
-    with atomic_dir(plan.final, overwrite=plan.cfg.overwrite) as tmp:
-        save_run(tmp, policy, trainer.ema_net, plan.data.normalizer, run_config)
-        _history_frame(history).write_parquet(tmp / "train.parquet")
-        write_json(tmp / "manifest.json", make_manifest("train", plan.identity, inputs=plan.inputs,
-                                                        figures={**losses, **figures}, wall_s=wall_s))
-    shutil.rmtree(plan.partial, ignore_errors=True)
-
-
-def _log_row(step: int, out: dict, dist: Dist, device: torch.device, wall_s: float) -> dict:
-    """The logged losses, averaged over every process (one all-reduce, on log steps only)."""
-    keys = [k for k in out if k not in ("lr",)]
-    values = torch.stack([torch.as_tensor(out[k], dtype=torch.float32, device=device) for k in keys])
-    if dist.world > 1:
-        torch.distributed.all_reduce(values)
-        values = values / dist.world
-    return {"step": step, **dict(zip(keys, values.tolist())), "lr": out["lr"], "time_s": wall_s}
 
 
 def run(cfg: TrainRunConfig, progress: Progress | None = None) -> Path:

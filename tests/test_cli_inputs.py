@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from stages.common import output_lock
+from pipeline.store import output_lock
 from tests.cli import invoke
 from tests.test_train import MLP, SHORT, write_tiny_dataset
 
@@ -103,12 +103,12 @@ def test_the_lock_is_held_across_processes_and_stale_temporaries_go(tmp_path):
     (tmp_path / ".out.old-cafef00d").mkdir()
     holder = subprocess.Popen([sys.executable, "-c", (
         "import sys, time; sys.path.insert(0, %r)\n"
-        "from stages.common import output_lock\n"
+        "from pipeline.store import output_lock\n"
         "with output_lock(%r):\n    print('held', flush=True); time.sleep(30)\n") % (os.getcwd(), str(final))],
         stdout=subprocess.PIPE, text=True)
     try:
         assert holder.stdout.readline().strip() == "held"
-        from stages.common import StageError
+        from pipeline.store import StoreError as StageError
         with pytest.raises(StageError, match=f"pid {holder.pid}"):
             with output_lock(final):
                 pass

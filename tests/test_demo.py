@@ -38,15 +38,15 @@ def _table(md: str) -> tuple[list[str], dict[tuple[str, int], tuple[float, float
 
 
 def _label(method: str, source: str, interpolant: str) -> str:
-    from stages.report import _column_label
+    from pipeline.analysis.tables import column_label
 
-    return _column_label((method, source, interpolant))
+    return column_label((method, source, interpolant))
 
 
 def _expected(eval_folders: list[Path]) -> dict[tuple[str, int], float]:
     """(column label, K) -> mean over seeds of the per-seed success rate, from episodes.parquet;
     a bare source's K = 0 goes to every column built on that source, or to a column of its own."""
-    from stages.evaluate import source_kind
+    from pipeline.sources.ref import source_kind
 
     df = pl.concat([pl.read_parquet(f / "episodes.parquet") for f in eval_folders])
     kind = {r: source_kind(r) for r in df["source"].unique().to_list()}

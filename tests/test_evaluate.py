@@ -19,7 +19,8 @@ from pipeline.nets import build_net
 from pipeline.rollout import RolloutHook, Window, episode_key, roughness, rollout
 from stages import evaluate as evaluate_stage
 from tests.cli import invoke
-from stages.evaluate import COLUMNS, EvalConfig
+from pipeline.evaluation import COLUMNS
+from stages.evaluate import EvalConfig
 
 RERUN = Path(__file__).resolve().parent.parent / ".venv" / "bin" / "rerun"
 OBS, ACT = 39, 28  # adroit-door
@@ -317,8 +318,8 @@ def test_report_of_nothing_exits_2(workdirs):
 
 def test_source_code_is_a_manifest_input(workdirs):
     """An edited heuristic must invalidate evaluations and training runs built on it."""
-    from pipeline.sources.base import SourceContext, make_source
-    from stages.common import source_code_inputs
+    from pipeline.sources import SourceContext, make_source
+    from pipeline.manifest import source_code_inputs
 
     task = get_task("adroit-door")
     norm = Normalizer(MinMax(-np.ones(task.obs_dim), np.ones(task.obs_dim)),
@@ -380,10 +381,10 @@ def test_bare_cvae_evaluation_follows_the_cvae_weights(workdirs):
           "--envs", 1, "--obs-horizon", 2, "--pred-horizon", 8, "--action-horizon", 4, "--out", "e")
     assert invoke(*ev).exit_code == 0
     manifest = json.loads((runs / "e" / "manifest.json").read_text())
-    assert manifest["inputs"]["source"]["path"].endswith("c/cvae.safetensors")
+    assert manifest["inputs"]["source.weights"]["path"].endswith("c/cvae.safetensors")
     assert invoke(*fit, "--steps", "4", "--overwrite").exit_code == 0
     stale = invoke(*ev)
     assert stale.exit_code == 2 and "already exists" in stale.output, stale.output
     assert invoke(*ev, "--overwrite").exit_code == 0
     redone = json.loads((runs / "e" / "manifest.json").read_text())
-    assert redone["inputs"]["source"]["sha256"] != manifest["inputs"]["source"]["sha256"]
+    assert redone["inputs"]["source.weights"]["sha256"] != manifest["inputs"]["source.weights"]["sha256"]

@@ -134,7 +134,7 @@ def test_pointnet_sampling_cache_matches_the_plain_forward():
 def test_grasp_heuristic_points_at_the_centre(grasp_data):
     import pipeline.sources  # noqa: F401
     from pipeline.data.dataset import load_meta
-    from pipeline.sources.base import SourceContext, make_source
+    from pipeline.sources import SourceContext, make_source
     from pipeline.grasp.model import actions_to_poses
 
     meta = load_meta(grasp_data)
@@ -244,7 +244,7 @@ def test_evaluate_a_bare_source_and_a_run_with_rerun(grasp_data, workdirs):
     assert r.exit_code == 0, r.output
     out = workdirs[1] / "eval-grasp-heuristic-tiny-grasp"
     df = pl.read_parquet(out / "episodes.parquet")
-    assert tuple(df.columns) == tuple(__import__("stages.grasp", fromlist=["COLUMNS"]).COLUMNS)
+    assert tuple(df.columns) == tuple(__import__("pipeline.grasp.evaluation", fromlist=["COLUMNS"]).COLUMNS)
     assert df.height == 2 * 2 and set(df["steps"]) == {0} and set(df["split"]) == {"test", "unseen"}
     assert df.null_count().sum_horizontal().item() == 0 and (df["emd"] > 0).all()
     summary = json.loads((out / "summary.json").read_text())

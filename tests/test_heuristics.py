@@ -21,7 +21,7 @@ import torch
 from pipeline.data.collect import collect, success_rate
 from pipeline.data.normalize import MinMax, Normalizer
 from pipeline.envs.registry import get_task
-from pipeline.sources.base import SourceContext, make_source
+from pipeline.sources import SourceContext, make_source
 from pipeline.sources.heuristic import HeuristicSource
 from pipeline.sources.scripted import MODES, ScriptedDoorExpert, is_reset_obs, run_episode
 

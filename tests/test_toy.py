@@ -16,6 +16,7 @@ from typer.testing import CliRunner
 import cli.app
 from pipeline.metrics import emd, spearman
 from pipeline.toy import (RING_RADIUS, RING_SD, SOURCES, TARGETS, ring_centres, sample_source, sample_target)
+from pipeline import toy_study
 from stages import toy as stage
 
 RERUN = Path(sys.executable).parent / "rerun"
@@ -171,10 +172,10 @@ def test_rrd_verifies_and_holds_every_diffusion_step(tiny_run):
         batch = chunk.to_record_batch()
         if "diffusion_step" in batch.schema.names:
             steps.setdefault(chunk.entity_path, set()).update(batch.column("diffusion_step").to_pylist())
-    K3 = "/" + stage.entity_path("ring", "gaussian", "power", 0.3, 3, 0)
+    K3 = "/" + toy_study.entity_path("ring", "gaussian", "power", 0.3, 3, 0)
     assert K3 == "/toy/ring/gaussian/power/d0.3/K3/seed0/samples"
     assert steps[K3] == {0, 1, 2, 3}
-    assert steps["/" + stage.entity_path("ring", "blurred", "power", 0.3, 1, 0)] == {0, 1}
+    assert steps["/" + toy_study.entity_path("ring", "blurred", "power", 0.3, 1, 0)] == {0, 1}
     assert steps["/toy/ring/ddim/K3/seed0/samples"] == {0, 1, 2, 3}
     assert "/toy/ring/target/seed0" in static
 
@@ -229,7 +230,7 @@ def test_gaussian_source_recovers_the_ring():
     cfg = stage.ToyConfig(steps=(40,), train_steps=1500, n_samples=1000)
     ref = sample_target("ring", 1000, g(100))
     torch.set_num_threads(1)
-    res = stage.train_and_evaluate(cfg, stage.ModelSpec("ring", "gaussian", "bridger", "power", 0.3, 0), ref)
+    res = toy_study.train_and_evaluate(cfg, toy_study.ModelSpec("ring", "gaussian", "bridger", "power", 0.3, 0), ref)
     (row,) = res.rows
     shifted = emd(sample_source("shifted", "ring", 1000, g(101)), ref)
     # measured: emd_source ≈ 0.62, emd_generated ≈ 0.12–0.13, shifted source ≈ 0.28, floor ≈ 0.05

@@ -22,9 +22,10 @@ from typer.testing import CliRunner
 
 from cli.app import load_commands
 from pipeline.checkpoint import load_run
+from pipeline.manifest import sha256_file
 from pipeline.data.dataset import build_meta, write_dataset
 from pipeline.data.steps import Episode, Steps
-from pipeline.sources import base as sources
+from pipeline.sources import registry as sources
 from pipeline.training import BatchOrder
 from stages import train as train_stage
 
@@ -158,7 +159,7 @@ def test_a_registered_source_kind_is_used_and_hashed(tiny, monkeypatch):
     assert res.exit_code == 0, res.output
     assert json.loads((tiny / "s" / "config.json").read_text())["source"] == "shift:0.5"
     inputs = json.loads((tiny / "s" / "manifest.json").read_text())["inputs"]
-    assert inputs["source.weights"]["sha256"] == train_stage.sha256_file(tiny / "shift.bin")
+    assert inputs["source.weights"]["sha256"] == sha256_file(tiny / "shift.bin")
 
 
 def test_a_source_made_for_other_dims_is_a_clear_error(tiny, monkeypatch):
@@ -188,7 +189,7 @@ def test_a_fitted_cvae_source_trains_and_one_for_other_horizons_is_refused(tiny)
     res = invoke("--source", "cvae:cv8+noise=0.1", *MLP, *SHORT, "--steps", "2", "--batch-size", "4", "--out", "b")
     assert res.exit_code == 0, res.output
     inputs = json.loads((tiny / "b" / "manifest.json").read_text())["inputs"]
-    assert inputs["source"]["sha256"] == train_stage.sha256_file(tiny / "cv8" / "cvae.safetensors")
+    assert inputs["source.weights"]["sha256"] == sha256_file(tiny / "cv8" / "cvae.safetensors")
     res = invoke("--source", "cvae:cv16", *MLP, *SHORT, "--steps", "2", "--out", "c")
     assert res.exit_code == 2 and "--source cvae:cv16" in said(res) and "pred_horizon 16" in said(res), res.output
     assert sorted(p.name for p in tiny.iterdir()) == ["b", "cv16", "cv8"]

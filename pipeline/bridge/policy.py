@@ -76,6 +76,29 @@ class PolicyConfig:
     def uses_source(self) -> bool:
         return self.method != "ddim"
 
+    @property
+    def interpolant_label(self) -> str:
+        """"power3" / "linear" for BRIDGeR, "" for the baselines (a report's column name)."""
+        if self.method != "bridger":
+            return ""
+        it = self.interpolant
+        return f"power{it.power}" if it.kind == "power" else it.kind
+
+    def check_steps(self, steps) -> None:
+        """ValueError unless every K in `steps` can be sampled: K >= 1 (K = 0 is the bare
+        source), and DDIM at most its training timesteps."""
+        if not steps:
+            raise ValueError("--steps: give at least one K, e.g. --steps 1,2,5,10")
+        bad = [k for k in steps if k < 1]
+        if bad:
+            raise ValueError(f"--steps: K must be >= 1 for a {self.method} run (got {bad[0]}); "
+                             "K = 0 is the bare source: evaluate the source itself")
+        if self.method == "ddim":
+            over = [k for k in steps if k > self.ddim.train_steps]
+            if over:
+                raise ValueError(f"--steps: DDIM takes at most K = {self.ddim.train_steps} steps (its training "
+                                 f"steps), got {over[0]}")
+
     def to_dict(self) -> dict:
         return asdict(self)
 

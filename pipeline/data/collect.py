@@ -55,3 +55,25 @@ def collect(task: Task, policy: Policy, episodes: int, sigma: float | np.ndarray
 def success_rate(episodes: list[Episode]) -> float:
     """Fraction of episodes in which the env reported success at any step."""
     return float(np.mean([ep.success.any() for ep in episodes])) if episodes else 0.0
+
+
+def collect_successful(task: Task, policy: Policy, episodes: int, first_seed: int, max_tries: int,
+                       progress: Callable[[int], None] | None = None) -> tuple[list[Episode], int]:
+    """Roll `policy` out (no added noise) with reset seeds first_seed, first_seed + 1, ... and
+    keep the episodes in which the env reported success, until `episodes` are kept or
+    `max_tries` were tried; returns (kept, tried). A failed episode is not a demonstration."""
+    env = task.make(first_seed)
+    rng = np.random.default_rng(first_seed)
+    sigma = np.zeros(task.action_dim)
+    kept, tried = [], 0
+    try:
+        while len(kept) < episodes and tried < max_tries:
+            ep = rollout_episode(env, task, policy, sigma, rng, first_seed + tried)
+            tried += 1
+            if ep.success.any():
+                kept.append(ep)
+                if progress:
+                    progress(len(kept))
+    finally:
+        env.close()
+    return kept, tried

@@ -11,8 +11,10 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.errors import UserError
 
-class DataError(ValueError):
+
+class DataError(UserError):
     """Bad input data. The message names the file (or source) and what was wrong."""
 
 

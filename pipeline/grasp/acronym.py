@@ -20,12 +20,14 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.errors import UserError
+
 TRANSFORMS_KEY = "grasps/transforms"
 LABELS_KEY = "grasps/qualities/flex/object_in_gripper"
 _OBJECT_KEYS = ("object/file", "object/scale", "object/com", "object/mass")
 
 
-class AcronymError(ValueError):
+class AcronymError(UserError):
     """A grasp or mesh file that is missing, corrupt or lacks a required key."""
 
 

@@ -78,3 +78,12 @@ def actions_to_poses(actions: torch.Tensor | np.ndarray, normalizer: Normalizer)
 def poses_to_actions(poses: np.ndarray, normalizer: Normalizer) -> np.ndarray:
     """(B, 4, 4) poses -> (B, 1, 6) normalised actions, float32."""
     return normalizer.action.normalize(pose_to_vec(poses)).astype(np.float32)[:, None]
+
+
+def grasp_train_config(cfg):
+    """A training config (any dataclass with the horizons and `net`) for a grasp dataset: one
+    cloud in, one grasp out (horizons 1/1/1) and the PointNet-conditioned net "pointnet"."""
+    import dataclasses  # noqa: PLC0415
+
+    return dataclasses.replace(cfg, obs_horizon=GRASP_WINDOW.obs_horizon, pred_horizon=GRASP_WINDOW.pred_horizon,
+                               action_horizon=GRASP_WINDOW.action_horizon, net="pointnet")

@@ -27,6 +27,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pipeline.errors import UserError
+
 PART_TYPES = ("box", "cylinder", "sphere")
 CATEGORIES = ("box", "cylinder", "sphere", "mug", "hammer", "ell", "dumbbell", "table")
 SIZE_CLASSES = {"small": 0.8, "medium": 1.0, "large": 1.25}
@@ -35,7 +37,7 @@ MASS_RANGE = (0.02, 0.4)
 MAX_FEATURE = 0.07  # m: the graspable feature of every object stays below this width
 
 
-class ProceduralError(ValueError):
+class ProceduralError(UserError):
     """A malformed part list (unknown type, wrong size length, non-finite values)."""
 
 

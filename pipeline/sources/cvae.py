@@ -322,6 +322,7 @@ class CvaeSource:
     def __init__(self, run: LoadedCvae, ctx: SourceContext, ref: str = "cvae", decoder_noise: float = 0.0):
         self.ref, self.model, self.decoder_noise = ref, run.model, float(decoder_noise)
         self.run_normalizer, self.ctx_normalizer = run.normalizer, ctx.normalizer
+        self.inputs = {"weights": Path(run.folder) / WEIGHTS_FILE}     # what its samples depend on
         self.renormalize = not _same(run.normalizer, ctx.normalizer)
 
     def sample(self, obs: Tensor, generator: torch.Generator | None = None) -> Tensor:

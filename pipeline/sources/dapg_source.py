@@ -78,5 +78,7 @@ def make_dapg_source(arg: str, ctx: SourceContext) -> DapgSource:
         raise ValueError("source 'dapg' needs a policy file: dapg:PATH")
     if not Path(path).is_file():
         raise FileNotFoundError(f"dapg:{path}: no such policy file")
-    return DapgSource(DapgPolicy.from_pickle(path), ctx, ref=f"dapg:{arg}", action_range=_action_range(ctx),
-                      **opts)
+    source = DapgSource(DapgPolicy.from_pickle(path), ctx, ref=f"dapg:{arg}", action_range=_action_range(ctx),
+                        **opts)
+    source.inputs = {"policy": Path(path)}                               # what its samples depend on
+    return source

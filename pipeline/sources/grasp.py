@@ -19,7 +19,7 @@ import torch
 from torch import Tensor
 
 from pipeline.grasp.heuristic import heuristic_grasps
-from pipeline.grasp.model import GRASP_TASK, obs_to_points, poses_to_actions
+from pipeline.grasp.model import obs_to_points, poses_to_actions
 from pipeline.sources.base import SourceContext
 
 
@@ -52,21 +52,3 @@ class GraspHeuristicSource:
 
 def make_grasp_heuristic(arg: str, ctx: SourceContext) -> GraspHeuristicSource:
     return GraspHeuristicSource(ctx)
-
-
-def register(kinds: dict) -> None:
-    """Add "grasp-heuristic" and make "heuristic" dispatch on the task."""
-    kinds["grasp-heuristic"] = make_grasp_heuristic
-    other = kinds.get("heuristic")
-    if getattr(other, "_grasp_dispatch", False):
-        return
-
-    def heuristic(arg: str, ctx: SourceContext):
-        if ctx.task == GRASP_TASK:
-            return GraspHeuristicSource(ctx, ref="heuristic")
-        if other is None:
-            raise ValueError("source 'heuristic': no heuristic for this task")
-        return other(arg, ctx)
-
-    heuristic._grasp_dispatch = True
-    kinds["heuristic"] = heuristic

@@ -22,7 +22,7 @@ the rest pose), no IK, no model of the latch or the door.
 
 Batched and env-free: obs (B, obs_horizon, obs_dim) normalised -> actions (B, pred_horizon,
 action_dim) normalised, through the dataset's Normalizer held from the SourceContext.
-Registered as SOURCE_KINDS["heuristic"]; dispatches on ctx.task ("adroit-door",
+Built by the registry as "heuristic"; dispatches on ctx.task ("adroit-door",
 "adroit-hammer"), ValueError for any other task. "heuristic:0.1" sets the noise std (in
 env-action units, default 0.05).
 """
@@ -35,7 +35,7 @@ import torch
 from torch import Tensor
 
 from pipeline.sources import _adroit as A
-from pipeline.sources.base import SOURCE_KINDS, SourceContext
+from pipeline.sources.base import SourceContext
 
 TASKS = ("adroit-door", "adroit-hammer")
 DEFAULT_NOISE = 0.05
@@ -217,5 +217,3 @@ class HeuristicSource:
 def make_heuristic_source(arg: str, ctx: SourceContext) -> HeuristicSource:
     return HeuristicSource(ctx, float(arg) if arg else DEFAULT_NOISE)
 
-
-SOURCE_KINDS["heuristic"] = make_heuristic_source

@@ -16,14 +16,13 @@ our procedural objects and MuJoCo test, so they show the paper's trend, not a ta
 from __future__ import annotations
 
 import json
-import time
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 import polars as pl
 
-from stages.common import StageError, atomic_dir, make_manifest, runs_dir, write_json
+from pipeline.analysis.tables import ReportError
+from pipeline.sources.ref import source_kind
 
 # (method, source kind, interpolant) -> group -> {K: (mean, std)}; groups "seen" / "unseen"
 _COLS = [("bridger", "cvae", "power3"), ("bridger", "heuristic", "power3"), ("bridger", "gaussian", "power3"),
@@ -87,17 +86,16 @@ def is_grasp_eval(folder: Path) -> bool:
 
 
 def load(folders: list[Path]) -> pl.DataFrame:
-    from stages.evaluate import source_kind  # noqa: PLC0415
 
     frames = []
     for folder in folders:
         try:
             df = pl.read_parquet(folder / "episodes.parquet")
         except Exception as exc:  # polars raises its own types
-            raise StageError(f"{folder}: cannot read the evaluation ({exc})") from None
+            raise ReportError(f"{folder}: cannot read the evaluation ({exc})") from None
         need = {"method", "source", "interpolant", "steps", "seed", "object", "split", "success_rate", "emd"}
         if need - set(df.columns):
-            raise StageError(f"{folder / 'episodes.parquet'}: missing columns {sorted(need - set(df.columns))}")
+            raise ReportError(f"{folder / 'episodes.parquet'}: missing columns {sorted(need - set(df.columns))}")
         kinds = {r: source_kind(r).replace("grasp-heuristic", "heuristic") for r in df["source"].unique().to_list()}
         frames.append(df.with_columns(pl.col("source").replace_strict(kinds, return_dtype=pl.Utf8).alias("source_kind"),
                                       pl.lit(str(folder)).alias("eval")))
@@ -226,19 +224,3 @@ def plot(c: pl.DataFrame, path: Path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
-
-
-def run(cfg, folders: list[Path]) -> Path:
-    """The grasp report of evaluation `folders` into cfg.out (default $BRIDGER_RUNS/report)."""
-    t0 = time.perf_counter()
-    df = load(folders)
-    c = cells(df)
-    out = Path(cfg.out) if cfg.out else runs_dir() / "report"
-    with atomic_dir(out, overwrite=cfg.overwrite) as tmp:
-        (tmp / "table.md").write_text(markdown(c))
-        plot(c, tmp / "grasp_vs_steps.png")
-        write_json(tmp / "cells.json", c.sort(["split", "method", "source_kind", "interpolant", "steps"]).to_dicts())
-        inputs = {f"eval{i}": f / "episodes.parquet" for i, f in enumerate(folders)}
-        write_json(tmp / "manifest.json", make_manifest("report", {**asdict(cfg), "task": "grasp"}, inputs=inputs,
-                                                        wall_s=time.perf_counter() - t0, figures={"cells": c.height}))
-    return out

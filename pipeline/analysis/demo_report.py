@@ -1,0 +1,178 @@
+"""The demo's report: per-cell statistics (rates, standard errors over seeds and over
+episodes), the headline sentence on BRIDGeR from an informative source against DDIM at
+K <= 5, and report.md / stats.json written into the report folder."""
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import asdict
+from pathlib import Path
+
+import polars as pl
+
+from pipeline.analysis.tables import column_label, source_label
+from pipeline.manifest import write_json
+
+def cell_stats(df: pl.DataFrame) -> list[dict]:
+    """Per (method, source kind, interpolant, K): episodes, successes, the success rate, its
+    mean ± std over seeds (ddof 0, as table.md), the standard error over seeds (sample std,
+    ddof 1, / sqrt(n_seeds); None with one seed) and the binomial standard error over all
+    episodes sqrt(p(1 − p) / n)."""
+    out = []
+    keys = ["task", "method", "source_kind", "interpolant", "steps"]
+    for key, g in sorted(df.group_by(keys), key=lambda x: (*map(str, x[0][:4]), x[0][4])):
+        per_seed = g.group_by("seed").agg(pl.col("success").cast(pl.Float64).mean().alias("s"))["s"].to_numpy()
+        n, succ = g.height, int(g["success"].sum())
+        p = succ / n
+        out.append({
+            "task": key[0], "method": key[1], "source": key[2], "interpolant": key[3], "K": int(key[4]),
+            "episodes": n, "successes": succ, "rate": p, "seeds": len(per_seed),
+            "seed_mean": float(per_seed.mean()), "seed_std": float(per_seed.std()),
+            "se_seeds": float(per_seed.std(ddof=1) / math.sqrt(len(per_seed))) if len(per_seed) > 1 else None,
+            "se_binomial": math.sqrt(p * (1 - p) / n),
+        })
+    return out
+
+
+def _label(method: str, source: str, interpolant: str) -> str:
+    return column_label((method, source, interpolant))
+
+
+def _outcome(row: dict) -> str:
+    return "beat" if row["beat"] else ("lost" if row["lost"] else "not distinguishable")
+
+
+def headline(stats: list[dict], ks: tuple[int, ...]) -> tuple[str, list[dict]]:
+    """BRIDGeR (power-3) from CVAE / heuristic against DDIM at every evaluated K <= 5, in numbers.
+
+    "Beat" = a higher success rate by more than two binomial standard errors of the difference,
+    sqrt(se_b² + se_d²)."""
+    by = {(s["task"], s["method"], s["source"], s["interpolant"], s["K"]): s for s in stats}
+    tasks = sorted({s["task"] for s in stats})
+    rows = []
+    for task in tasks:
+        for k in (k for k in ks if k <= 5):
+            ddim = by.get((task, "ddim", "gaussian", "", k))
+            informative = sorted({s["source"] for s in stats if s["task"] == task and s["method"] == "bridger"
+                                  and s["source"].partition("+")[0] in ("cvae", "heuristic")})
+            for src in informative:
+                br = by.get((task, "bridger", src, "power3", k))
+                if ddim is None or br is None:
+                    continue
+                diff = br["rate"] - ddim["rate"]
+                se = math.sqrt(br["se_binomial"] ** 2 + ddim["se_binomial"] ** 2)
+                rows.append({"task": task, "source": src, "K": k, "bridger": br["rate"], "ddim": ddim["rate"],
+                             "diff": diff,
+                             "counts": f"{br['successes']}/{br['episodes']} vs {ddim['successes']}/{ddim['episodes']}",
+                             "se_diff": se, "beat": diff > 2 * se, "lost": diff < -2 * se,
+                             "episodes": br["episodes"]})
+    if not rows:
+        return "No K <= 5 was evaluated, so BRIDGeR and DDIM are not compared at K <= 5 here.", rows
+    beat = [r for r in rows if r["beat"]]
+    lost = [r for r in rows if r["lost"]]
+    where = (lambda r: f"{r['task'].removeprefix('adroit-')} ") if len(tasks) > 1 else (lambda r: "")
+    detail = "; ".join(f"{where(r)}{source_label(r['source'])} K={r['K']} {_outcome(r)}: "
+                       f"{r['bridger']:.2f} vs DDIM {r['ddim']:.2f} ({r['counts']}; difference {r['diff']:+.2f} ± {r['se_diff']:.2f})"
+                       for r in rows)
+    n = rows[0]["episodes"]
+    if len(beat) == len(rows):
+        verdict = "Yes: here BRIDGeR from an informative source beat DDIM at every K ≤ 5 compared"
+    elif beat:
+        verdict = (f"Partly: here BRIDGeR from an informative source beat DDIM in {len(beat)} of {len(rows)} "
+                   f"(source, K ≤ 5) comparisons")
+    else:
+        verdict = "No: here BRIDGeR from an informative source did not beat DDIM at any K ≤ 5"
+    if lost:
+        verdict += f", and did worse than DDIM in {len(lost)} of them"
+    caveat = ""
+    best_ddim = max(r["ddim"] for r in rows)
+    if best_ddim < 0.1 <= max(r["bridger"] for r in rows):
+        caveat = (f" DDIM itself succeeds at most {best_ddim:.2f} at these K, so the comparison is against a "
+                  "baseline that is not trained to the task at this budget.")
+    if max(max(r["bridger"], r["ddim"]) for r in rows) < 0.2:
+        caveat = (" Every rate compared is below 0.2, and a binomial standard error is 0 at a rate of 0, so "
+                  "this is weak evidence either way: the policies are far from trained at this budget.")
+    return (f"{verdict} (\"beat\" = higher success by more than 2 binomial standard errors of the difference, "
+            f"{n} episodes a cell): {detail}.{caveat}"), rows
+
+
+def write_report(folder: Path, cfg, b, df: pl.DataFrame, stats: list[dict], table_md: str,
+                 facts: dict) -> str:
+    sentence, rows = headline(stats, b.steps)
+    lines = [f"# BRIDGeR demo: {cfg.setting} ({cfg.budget} budget)", ""]
+    body = table_md[table_md.index("\n## "):].strip() if "\n## " in table_md else table_md
+    lines += ["Cells: mean ± std over seeds of the per-seed success rate; K = 0 is the source alone "
+              "(DDIM's K = 0 is the Gaussian). Layout of the paper's Table I (stages.report: report/table.md).",
+              "", body.replace("## ", "### "), ""]
+    lines += ["![success against K](report/success_vs_steps.png)", "", f"**BRIDGeR vs DDIM at K ≤ 5.** {sentence}", ""]
+    lines += ["## Standard errors", "",
+              "Success rate over all episodes of the cell; SE(seeds) = sample std of the per-seed rates "
+              "(ddof 1) / sqrt(seeds); SE(binomial) = sqrt(p(1 − p) / episodes). The table's ± is the "
+              "std over seeds (ddof 0), as in the paper.", "",
+              "| task | column | K | episodes | successes | rate | mean ± std (seeds) | SE(seeds) | SE(binomial) |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    for s in stats:
+        label = "Source / " + source_label(s["source"]) if s["method"] == "source" \
+            else _label(s["method"], s["source"], s["interpolant"])
+        se_seeds = "n/a (1 seed)" if s["se_seeds"] is None else f"{s['se_seeds']:.3f}"
+        lines.append(f"| {s['task']} | {label} | {s['K']} | {s['episodes']} | {s['successes']} | {s['rate']:.3f} | "
+                     f"{s['seed_mean']:.2f} ± {s['seed_std']:.2f} | {se_seeds} | {s['se_binomial']:.3f} |")
+    lines += ["", "## How these numbers were made", ""]
+    lines += [f"- {line}" for line in facts["lines"]]
+    lines += ["", "Every number above was computed in the run that wrote this file, from the "
+              "episodes.parquet files listed in manifest.json.", ""]
+    text = "\n".join(lines)
+    (folder / "report.md").write_text(text)
+    write_json(folder / "stats.json", {"cells": stats, "headline": sentence, "comparisons": rows, **facts})
+    return sentence
+
+
+
+def facts(cfg, b, metas: dict[str, tuple[dict, Path, dict]], params: dict,
+           walls: dict, skipped: dict, wall: float, rerun_run: Path, rerun_k: int, rrd: Path) -> dict:
+    n_params = sorted(set(params.values()))
+    net = (f"U-Net, down_dims {','.join(map(str, b.down_dims))}" if b.net == "unet"
+           else f"residual MLP, width {b.hidden}, {b.depth} blocks")
+    data_lines, cvae_params = [], []
+    for task, (data_meta, dataset, cvae_figs) in metas.items():
+        prov = data_meta.get("provenance", {})
+        cvae_params.append(cvae_figs.get("params", 0))
+        if cfg.setting == "door-scripted":
+            data_lines.append(f"Demonstrations: the scripted door expert, {prov.get('episodes_kept')} successful "
+                              f"episodes kept of {prov.get('episodes_tried')} tried (only successes are recorded), "
+                              f"{data_meta.get('num_steps')} steps, dataset {dataset}.")
+        elif cfg.setting == "door-human":
+            data_lines.append(f"Demonstrations: the DAPG human demos {prov.get('path')}, "
+                              f"{data_meta.get('num_episodes')} episodes, {data_meta.get('num_steps')} steps, "
+                              f"dataset {dataset}.")
+        else:
+            rate = data_meta.get("success_rate")
+            data_lines.append(f"{task}: {data_meta.get('num_episodes')} rollouts of the DAPG expert "
+                              f"{prov.get('policy')} with its own action noise (expert success in them "
+                              f"{rate if rate is None else f'{rate:.2f}'}), {data_meta.get('num_steps')} steps, "
+                              f"dataset {dataset}.")
+    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
+    lines = [
+        *data_lines,
+        f"CVAE: {', '.join(f'{p:,}' for p in sorted(set(cvae_params)))} parameters, {b.cvae_steps} steps, "
+        f"batch {b.batch_size}.",
+        f"Networks: the same {net} for every method, "
+        f"{', '.join(f'{p:,}' for p in n_params)} parameters; {b.train_steps} steps, batch {b.batch_size}, "
+        f"peak lr {b.lr:g} ({b.warmup_steps} warm-up steps, cosine decay); window obs {b.obs_horizon} / "
+        f"predict {b.pred_horizon} / execute {b.action_horizon} (models and bare sources alike).",
+        f"BRIDGeR: power-3 interpolant (and linear where listed), γ scale d = {cfg.gamma_scale}, ε scale "
+        f"c = {cfg.eps_scale} (used by the SDE only), network predicting {cfg.velocity!r}, sampler {cfg.sampler} "
+        f"(README: what each measured); DDIM: the same network predicting {cfg.prediction!r}, deterministic DDIM "
+        f"with trailing timesteps.",
+        f"Evaluation: K ∈ {{{', '.join(map(str, b.steps))}}}, seeds {', '.join(map(str, b.seeds))} × "
+        f"{b.episodes} episodes each (episode e of seed s resets with s·10000 + e, the same initial states for "
+        f"every method); bare sources at K = 0.",
+        f"Rerun recording: {rerun_run.name} at K = {rerun_k}, {b.rerun_episodes} episode(s) of seed "
+        f"{b.seeds[0]}: {rrd} (open it with `bridger view {rrd}`).",
+        f"Wall time of this run: {wall:.0f} s; by stage: "
+        + ", ".join(f"{k} {v:.0f} s" + (" (skipped)" if skipped.get(k) else "") for k, v in walls.items()) + ".",
+        f"Load average at the end (1, 5, 15 min): {load[0]:.2f}, {load[1]:.2f}, {load[2]:.2f} on "
+        f"{os.cpu_count()} cores.",
+    ]
+    return {"lines": lines, "wall_s": wall, "stage_wall_s": walls, "params": params,
+            "load_avg": list(load), "budget": asdict(b), "rerun": str(rrd)}

@@ -1,0 +1,231 @@
+"""Evaluation tables in the layout of the paper's Table I, and the success-against-K plot.
+
+table.md: one section per task; rows K (0 = the bare source), columns method / source
+(/ interpolant for BRIDGeR), cells mean ± std over seeds of the per-seed success rate (the
+number of sub-tasks for Kitchen). A bare-source evaluation (method "source") fills the
+K = 0 row of every column built on that source, as the paper's k = 0 row does (DDIM's
+K = 0 is the Gaussian). Where the setting is the paper's (adroit-door trained on the human
+demonstrations), each cell also shows the paper's number for the same column and K.
+success_vs_steps.png: success against K, one line per column, one panel per task.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+
+from pipeline.errors import UserError
+from pipeline.sources.ref import source_kind
+
+
+class ReportError(UserError):
+    """An evaluation folder a report cannot be made from."""
+
+
+# The paper's Adroit Door numbers with the Large data size (5k sequences of the DAPG human
+# demonstrations): success rate mean ± std over 3 seeds, 100 episodes each.
+# BRIDGeR (Power3), Residual and DDIM: Table IX (table:full_d4rl_franka_large_main; k = 0, 5,
+# 20, 80 also in Table I); BRIDGeR / Linear: the Large-data interpolant table (table:full_d4rl_franka_large_interpolant).
+# Keyed by (method, source kind, interpolant) -> {K: (mean, std)}.
+PAPER_DOOR_LARGE: dict[tuple[str, str, str], dict[int, tuple[float, float]]] = {
+    ("bridger", "cvae", "power3"): {0: (0.21, 0.04), 5: (0.60, 0.15), 10: (0.54, 0.18), 20: (0.52, 0.23),
+                                    40: (0.48, 0.19), 80: (0.50, 0.14)},
+    ("bridger", "heuristic", "power3"): {0: (0.22, 0.06), 5: (0.00, 0.00), 10: (0.27, 0.01), 20: (0.45, 0.04),
+                                         40: (0.72, 0.02), 80: (0.63, 0.08)},
+    ("bridger", "gaussian", "power3"): {0: (0.00, 0.00), 5: (0.08, 0.06), 10: (0.07, 0.05), 20: (0.10, 0.07),
+                                        40: (0.07, 0.05), 80: (0.12, 0.09)},
+    ("residual", "cvae", ""): {0: (0.21, 0.04), 5: (0.04, 0.06), 10: (0.04, 0.06), 20: (0.04, 0.06),
+                               40: (0.04, 0.06), 80: (0.04, 0.06)},
+    ("residual", "heuristic", ""): {0: (0.22, 0.06), 5: (0.00, 0.00), 10: (0.00, 0.00), 20: (0.00, 0.00),
+                                    40: (0.00, 0.00), 80: (0.00, 0.00)},
+    ("ddim", "gaussian", ""): {0: (0.00, 0.00), 5: (0.02, 0.02), 10: (0.31, 0.08), 20: (0.38, 0.11),
+                               40: (0.03, 0.00), 80: (0.05, 0.02)},
+    ("bridger", "cvae", "linear"): {0: (0.21, 0.04), 5: (0.44, 0.26), 10: (0.44, 0.32), 20: (0.45, 0.29),
+                                    40: (0.46, 0.30), 80: (0.42, 0.29)},
+    ("bridger", "heuristic", "linear"): {0: (0.22, 0.06), 5: (0.16, 0.01), 10: (0.16, 0.02), 20: (0.18, 0.03),
+                                         40: (0.11, 0.02), 80: (0.14, 0.06)},
+    ("bridger", "gaussian", "linear"): {0: (0.00, 0.00), 5: (0.04, 0.06), 10: (0.21, 0.15), 20: (0.31, 0.20),
+                                        40: (0.33, 0.18), 80: (0.20, 0.09)},
+}
+PAPER_TASK = "adroit-door"
+
+_METHOD_ORDER = {"bridger": 0, "residual": 1, "ddim": 2, "source": 3}
+_SOURCE_ORDER = {"cvae": 0, "heuristic": 1, "gaussian": 2}
+_METHOD_LABEL = {"bridger": "BRIDGeR", "residual": "Residual", "ddim": "DDIM", "source": "Source"}
+_SOURCE_LABEL = {"cvae": "CVAE", "heuristic": "Heuristic", "gaussian": "Gaussian", "dapg": "DAPG"}
+
+
+def load(folders) -> tuple[pl.DataFrame, list[dict]]:
+    """All episodes of the evaluation folders (with a source_kind column and the data_kind of
+    their evaluation) and their summaries. ReportError names a folder that cannot be read."""
+    frames, summaries = [], []
+    for folder in map(Path, folders):
+        try:
+            df = pl.read_parquet(folder / "episodes.parquet")
+            summary = json.loads((folder / "summary.json").read_text()) if (folder / "summary.json").is_file() else {}
+        except Exception as exc:  # polars / json raise their own types
+            raise ReportError(f"{folder}: cannot read the evaluation ({exc})") from None
+        missing = {"task", "method", "source", "interpolant", "steps", "seed", "success"} - set(df.columns)
+        if missing:
+            raise ReportError(f"{folder / 'episodes.parquet'}: missing columns {sorted(missing)}")
+        if "subtasks" not in df.columns:
+            df = df.with_columns(pl.col("success").cast(pl.Int64).alias("subtasks"))
+        kinds = {ref: source_kind(ref) for ref in df["source"].unique().to_list()}
+        df = df.with_columns(pl.col("source").replace_strict(kinds, return_dtype=pl.Utf8).alias("source_kind"),
+                             pl.lit(summary.get("data_kind") or "").alias("data_kind"),
+                             pl.lit(summary.get("metric") or "success").alias("metric"),
+                             pl.lit(str(folder)).alias("eval"))
+        frames.append(df.select(["task", "method", "source", "source_kind", "interpolant", "steps", "seed",
+                                 "success", "subtasks", "data_kind", "metric", "eval"]))
+        summaries.append({**summary, "folder": str(folder)})
+    if not frames:
+        raise ReportError("report: give at least one evaluation folder")
+    return pl.concat(frames), summaries
+
+
+def cells(df: pl.DataFrame) -> pl.DataFrame:
+    """(task, method, source_kind, interpolant, steps) -> mean, std over seeds, seeds, metric."""
+    per_seed = df.group_by(["task", "method", "source_kind", "interpolant", "steps", "seed", "metric"]).agg(
+        pl.when(pl.col("metric").first() == "subtasks").then(pl.col("subtasks").cast(pl.Float64).mean())
+        .otherwise(pl.col("success").cast(pl.Float64).mean()).alias("score"))
+    return per_seed.group_by(["task", "method", "source_kind", "interpolant", "steps", "metric"]).agg(
+        pl.col("score").mean().alias("mean"), pl.col("score").std(ddof=0).alias("std"),
+        pl.col("seed").n_unique().alias("seeds"))
+
+
+Column = tuple[str, str, str]  # (method, source kind, interpolant)
+
+
+def source_label(kind: str) -> str:
+    """"cvae" -> "CVAE"; "heuristic+noise=1" -> "Heuristic + noise 1" (a degraded source)."""
+    base, *mods = kind.split("+")
+    return " + ".join([_SOURCE_LABEL.get(base, base), *(m.replace("=", " ") for m in mods)])
+
+
+def column_label(col: Column) -> str:
+    method, src, interp = col
+    parts = [_METHOD_LABEL.get(method, method)]
+    if method != "ddim":
+        parts.append(source_label(src))
+    if interp:
+        parts.append(interp[0].upper() + interp[1:])
+    return " / ".join(parts)
+
+
+def _column_key(col: Column):
+    return (_METHOD_ORDER.get(col[0], 9), _SOURCE_ORDER.get(col[1].partition("+")[0], 5), col[1], col[2])
+
+
+def task_grid(c: pl.DataFrame, task: str) -> tuple[list[Column], list[int], dict]:
+    """Columns, Ks and {(column, K): (mean, std, seeds)} of one task, k = 0 filled from sources."""
+    rows = c.filter(pl.col("task") == task)
+    refined = [r for r in rows.iter_rows(named=True) if r["method"] != "source"]
+    bare = [r for r in rows.iter_rows(named=True) if r["method"] == "source"]
+    columns = sorted({(r["method"], r["source_kind"], r["interpolant"]) for r in refined}, key=_column_key)
+    grid = {((r["method"], r["source_kind"], r["interpolant"]), r["steps"]): (r["mean"], r["std"], r["seeds"])
+            for r in refined}
+    for r in bare:
+        homes = [col for col in columns if col[1] == r["source_kind"]]
+        if not homes:
+            homes = [("source", r["source_kind"], "")]
+            columns.append(homes[0])
+        for col in homes:
+            grid[(col, 0)] = (r["mean"], r["std"], r["seeds"])
+    columns = sorted(set(columns), key=_column_key)
+    ks = sorted({k for _, k in grid})
+    return columns, ks, grid
+
+
+def _fmt(mean: float, std: float | None) -> str:
+    return f"{mean:.2f} ± {0.0 if std is None or np.isnan(std) else std:.2f}"
+
+
+def _paper_setting(df: pl.DataFrame, task: str) -> bool:
+    """The paper's setting: adroit-door, and a model trained on human demonstrations."""
+    if task != PAPER_TASK:
+        return False
+    kinds = df.filter((pl.col("task") == task) & (pl.col("method") != "source"))["data_kind"].unique().to_list()
+    return "human" in kinds
+
+
+def markdown(df: pl.DataFrame, c: pl.DataFrame) -> str:
+    lines = ["# Evaluation: success against diffusion steps K", "",
+             "Cells: mean ± std over seeds of the per-seed success rate (Kitchen: sub-tasks completed). "
+             "K = 0 is the source policy alone. Layout of the paper's Table I.", ""]
+    tasks = sorted(c["task"].unique().to_list(), key=_task_order)
+    for task in tasks:
+        columns, ks, grid = task_grid(c, task)
+        paper = _paper_setting(df, task)
+        metric = c.filter(pl.col("task") == task)["metric"][0]
+        lines += [f"## {task}" + (" (sub-tasks)" if metric == "subtasks" else " (success rate)"), ""]
+        if paper:
+            lines += ["Beside ours, in parentheses: the paper's number for the same column and K "
+                      "(Tables I / IX and the Large-data interpolant table, 3 seeds × 100 episodes).", ""]
+        lines.append("| K | " + " | ".join(column_label(col) for col in columns) + " |")
+        lines.append("|---|" + "---|" * len(columns))
+        for k in ks:
+            row = [f"k={k}"]
+            for col in columns:
+                cell = grid.get((col, k))
+                text = _fmt(cell[0], cell[1]) if cell else "-"
+                ref = PAPER_DOOR_LARGE.get(col, {}).get(k) if paper else None
+                if ref is not None:
+                    text += f" (paper {_fmt(*ref)})"
+                row.append(text)
+            lines.append("| " + " | ".join(row) + " |")
+        seeds = sorted({int(v[2]) for v in grid.values()})
+        lines += ["", f"Seeds per cell: {', '.join(map(str, seeds))}.", ""]
+    return "\n".join(lines) + "\n"
+
+
+def _task_order(task: str):
+    from pipeline.envs.registry import TASKS  # noqa: PLC0415
+
+    names = list(TASKS)
+    return (names.index(task) if task in names else len(names), task)
+
+
+def plot(df: pl.DataFrame, c: pl.DataFrame, path: Path) -> Path:
+    import matplotlib  # noqa: PLC0415
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    tasks = sorted(c["task"].unique().to_list(), key=_task_order)
+    fig, axes = plt.subplots(1, len(tasks), figsize=(5.2 * len(tasks), 3.8), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        columns, ks, grid = task_grid(c, task)
+        paper = _paper_setting(df, task)
+        ticks = set(ks)
+        for i, col in enumerate(columns):
+            pts = sorted((k, v) for (cc, k), v in grid.items() if cc == col)
+            x = np.array([k for k, _ in pts], dtype=float)
+            y = np.array([v[0] for _, v in pts])
+            e = np.nan_to_num(np.array([v[1] if v[1] is not None else 0.0 for _, v in pts], dtype=float))
+            colour = f"C{i % 10}"
+            ax.errorbar(x, y, yerr=e, marker="o", ms=4, capsize=3, color=colour, label=column_label(col))
+            ref = PAPER_DOOR_LARGE.get(col) if paper else None
+            if ref:
+                kk = sorted(ref)
+                ticks.update(kk)
+                ax.plot(kk, [ref[k][0] for k in kk], ls=":", marker="x", ms=4, color=colour,
+                        label=f"{column_label(col)} (paper)")
+        ax.set_xscale("symlog", linthresh=1)
+        ax.set_xticks(sorted(ticks))
+        ax.set_xticklabels([str(k) for k in sorted(ticks)])
+        metric = c.filter(pl.col("task") == task)["metric"][0]
+        ax.set_xlabel("diffusion steps K")
+        ax.set_ylabel("sub-tasks completed" if metric == "subtasks" else "success rate")
+        if metric != "subtasks":
+            ax.set_ylim(-0.03, 1.03)
+        ax.set_title(task)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+

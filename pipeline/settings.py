@@ -1,0 +1,145 @@
+"""The demo's settings as data: what each `bridger demo --setting` trains and evaluates at each
+budget. The stage (stages/demo.py) runs them; nothing here touches a file.
+
+Settings: "door-scripted" (the default; the embedded scripted expert's demonstrations,
+nothing downloaded), "door-human" (the 25 DAPG human demonstrations, the paper's Table I
+columns), "adroit-expert" (25 rollouts of each DAPG expert policy on door, hammer, pen and
+relocate). Budgets: "tiny" (a minute, for tests), "default" (what 2 CPU cores do in the
+times the README gives), "paper" (the paper's widths and steps).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+TASK = "adroit-door"
+SETTINGS = ("door-scripted", "door-human", "adroit-expert")
+EXPERT_TASKS = ("adroit-door", "adroit-hammer", "adroit-pen", "adroit-relocate")
+HEURISTIC_TASKS = ("adroit-door", "adroit-hammer")   # pipeline/sources/heuristic.py
+COLLECT_SEED = 1_000_000           # reset seed of the first demonstration episode
+EXPERT_FILES = ("pipeline/sources/scripted.py", "pipeline/sources/_adroit.py")
+
+
+
+@dataclass(frozen=True)
+class Budget:
+    """How much of everything one demo run does."""
+
+    demos: int                              # scripted: successful episodes recorded
+    cvae_steps: int
+    train_steps: int
+    batch_size: int
+    warmup_steps: int
+    steps: tuple[int, ...]                  # K evaluated
+    episodes: int                           # per seed
+    seeds: tuple[int, ...]
+    envs: int
+    down_dims: tuple[int, ...] = (32, 64, 128)   # net "unet"
+    net: str = "unet"                       # unet | mlp (the same net for every method)
+    hidden: int = 512                       # net "mlp": width
+    depth: int = 3                          # net "mlp": residual blocks
+    obs_horizon: int = 2                    # the window of every model and bare source
+    pred_horizon: int = 16
+    action_horizon: int = 8
+    cvae_hidden: int = 256
+    lr: float = 1e-3
+    rerun_episodes: int = 2
+    max_tries_factor: int = 3
+
+
+# The default network and budget for every setting (README, "Baselines that train"): a
+# residual MLP of width 128 and 3 blocks trained 30,000 steps of 64 windows. On the scripted
+# door data the learners were limited by optimizer steps, not width: width 512 at 5,000
+# steps took longer than width 128 at 30,000 and succeeded about half as often.
+DEFAULT_NET = dict(net="mlp", hidden=128, depth=3, train_steps=30000, batch_size=64, warmup_steps=200)
+DEFAULT_SCRIPTED = Budget(demos=100, cvae_steps=6000, steps=(1, 2, 5, 10), episodes=20, seeds=(0, 1, 2), envs=20,
+                          **DEFAULT_NET)
+
+BUDGETS: dict[str, dict[str, Budget]] = {
+    "door-scripted": {
+        "tiny": Budget(demos=3, cvae_steps=20, train_steps=20, batch_size=32, warmup_steps=5, steps=(1, 2),
+                       episodes=2, seeds=(0,), envs=2, rerun_episodes=1, net="mlp", hidden=64),
+        "default": DEFAULT_SCRIPTED,
+    },
+    # adroit-expert: `demos` DAPG expert rollouts per task (the policy's own action noise)
+    "adroit-expert": {
+        "tiny": Budget(demos=2, cvae_steps=20, train_steps=20, batch_size=32, warmup_steps=5, steps=(5, 20),
+                       episodes=2, seeds=(0,), envs=2, rerun_episodes=1, net="mlp", hidden=64),
+        "default": Budget(demos=25, cvae_steps=3000, steps=(5, 20, 80), episodes=20, seeds=(0, 1, 2), envs=20,
+                          **DEFAULT_NET),
+        "paper": Budget(demos=25, cvae_steps=10000, train_steps=50000, batch_size=256, warmup_steps=500,
+                        steps=(5, 20, 80), episodes=100, seeds=(0, 1, 2), envs=25, down_dims=(256, 512, 1024),
+                        cvae_hidden=1024, lr=1e-4),
+    },
+    "door-human": {
+        "tiny": Budget(demos=0, cvae_steps=20, train_steps=20, batch_size=32, warmup_steps=5, steps=(5, 20),
+                       episodes=2, seeds=(0,), envs=2, rerun_episodes=1),
+        # the scripted default's network and steps, K = 5, 20, 80
+        "default": Budget(demos=0, cvae_steps=6000, steps=(5, 20, 80), episodes=20, seeds=(0, 1, 2), envs=20,
+                          **DEFAULT_NET),
+        # the paper's scale: its U-Net widths and batch, 3 seeds x 100 episodes (hours on a CPU)
+        "paper": Budget(demos=0, cvae_steps=10000, train_steps=50000, batch_size=256, warmup_steps=500,
+                        steps=(5, 20, 80), episodes=100, seeds=(0, 1, 2), envs=25, down_dims=(256, 512, 1024),
+                        cvae_hidden=1024, lr=1e-4),
+    },
+}
+
+
+@dataclass(frozen=True)
+class Model:
+    """One trained column of the table."""
+
+    method: str                             # bridger | residual | ddim
+    source: str | None                      # cvae | heuristic | gaussian [+noise=S] | None (ddim)
+    interpolant: str = "power"              # bridger: power (m = 3) | linear
+
+    def name(self, prefix: str) -> str:
+        if self.method == "ddim":
+            return f"{prefix}-ddim"
+        interp = f"-{self.interpolant}" if self.method == "bridger" else ""
+        return f"{prefix}-{self.method}{interp}-{slug(self.source)}"
+
+    def source_ref(self, cvae_run: str) -> str | None:
+        """The source ref the model trains from: "cvae" names the setting's CVAE run."""
+        return None if self.source is None else source_ref(self.source, cvae_run)
+
+
+def source_ref(source: str, cvae_run: str) -> str:
+    """"cvae+noise=1" -> "cvae:RUN+noise=1"; other sources are refs already."""
+    base, plus, suffix = source.partition("+")
+    return (f"cvae:{cvae_run}" if base == "cvae" else base) + plus + suffix
+
+
+def slug(source: str) -> str:
+    """A source for run and folder names: "heuristic+noise=1" -> "heuristic-noise1"."""
+    return source.replace("+", "-").replace("=", "")
+
+
+# The scripted door demonstrations are multi-modal (two grasp modes, random timing), and a
+# deterministic source (the heuristic) or a near-deterministic one (the CVAE) carries no
+# spread for BRIDGeR's deterministic transport to turn into the target's modes: trained from
+# the plain sources, BRIDGeR stayed at 0.20-0.27 success while DDIM reached 0.68; from the
+# same sources with N(0, 1) noise added it reached 0.47-0.60 (README, "Main job").
+SPREAD = "+noise=1"
+
+
+MODELS = {
+    "door-scripted": (Model("bridger", "cvae" + SPREAD), Model("bridger", "heuristic" + SPREAD),
+                      Model("bridger", "gaussian"), Model("ddim", None)),
+    "door-human": (Model("bridger", "cvae"), Model("bridger", "heuristic"), Model("bridger", "gaussian"),
+                   Model("bridger", "cvae", "linear"), Model("bridger", "heuristic", "linear"),
+                   Model("bridger", "gaussian", "linear"), Model("residual", "cvae"),
+                   Model("residual", "heuristic"), Model("ddim", None)),
+    "adroit-expert": (Model("bridger", "cvae"), Model("bridger", "heuristic"), Model("bridger", "gaussian"),
+                      Model("bridger", "cvae", "linear"), Model("residual", "cvae"), Model("ddim", None)),
+}
+BARE_SOURCES = {setting: ("cvae", "heuristic", "gaussian") for setting in SETTINGS}
+BARE_SOURCES["door-scripted"] += ("cvae" + SPREAD, "heuristic" + SPREAD)
+
+
+def models_for(setting: str, task: str) -> tuple["Model", ...]:
+    """The setting's columns, less the heuristic where the task has none."""
+    return tuple(m for m in MODELS[setting] if not is_heuristic(m.source) or task in HEURISTIC_TASKS)
+
+
+def is_heuristic(source: str | None) -> bool:
+    return source is not None and source.partition("+")[0] == "heuristic"

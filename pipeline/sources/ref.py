@@ -1,0 +1,44 @@
+"""One parser for source references, the strings that name a source on the command line:
+
+    KIND[:ARG][+noise=SIGMA][+blend=P]...      e.g. "cvae:cvae-door+noise=0.3", "heuristic"
+
+`SourceRef.parse(text)` splits it; `.kind_label` is the kind with its degradations
+("cvae+noise=0.3"), which names a column of a report whatever run or path ARG is.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from pipeline.sources.degrade import split_ref
+
+
+@dataclass(frozen=True)
+class SourceRef:
+    kind: str
+    arg: str
+    mods: tuple[tuple[str, float], ...]
+    text: str
+
+    @classmethod
+    def parse(cls, text: str) -> "SourceRef":
+        """ValueError for a malformed degradation suffix (pipeline/sources/degrade.py)."""
+        base, mods = split_ref(text)
+        kind, _, arg = base.partition(":")
+        return cls(kind, arg, tuple(mods), text)
+
+    @property
+    def base(self) -> str:
+        return f"{self.kind}:{self.arg}" if self.arg else self.kind
+
+    @property
+    def kind_label(self) -> str:
+        return self.kind + "".join(f"+{k}={v:g}" for k, v in self.mods)
+
+
+def source_kind(text: str) -> str:
+    """"cvae:RUN+noise=0.3" -> "cvae+noise=0.3"; "dapg:/x/door-v0.pickle" -> "dapg"; a malformed
+    ref is returned as it is."""
+    try:
+        return SourceRef.parse(text).kind_label
+    except ValueError:
+        return text.partition(":")[0]
