@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.util
 import json
 from pathlib import Path
 
@@ -19,8 +18,6 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     for name in MODULES:
         if args.only and name.split(".")[-1] not in args.only:
-            continue
-        if importlib.util.find_spec(name) is None:
             continue
         mod = importlib.import_module(name)
         figures = mod.run(args.out)

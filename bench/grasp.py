@@ -46,7 +46,7 @@ def agreement(tester, poses: np.ndarray, labels: np.ndarray) -> dict:
 def first_config():
     """The grasp test as first written (box fingers over the whole finger length, friction 1.0,
     no start clearance, no slip limit): the "before" row."""
-    from pipeline.grasp.mujoco_test import GraspTestConfig
+    from pipeline.grasp.trial import GraspTestConfig
 
     return GraspTestConfig(gripper="boxes", friction=1.0, start_clearance=0.0, max_slip_rad=None)
 
@@ -54,7 +54,7 @@ def first_config():
 def acronym_agreement(n: int = 100, seed: int = 0, config=None, modes=("hull", "pieces")) -> dict:
     from pipeline.grasp.acronym import load_grasps
     from pipeline.grasp.decompose import convex_decomposition
-    from pipeline.grasp.mujoco_test import GraspTester
+    from pipeline.grasp.trial import GraspTester
 
     root = _root()
     out = {}
@@ -89,7 +89,7 @@ def acronym_agreement(n: int = 100, seed: int = 0, config=None, modes=("hull", "
 def procedural_rate(n: int = 200) -> dict:
     from pipeline.grasp import procedural
     from pipeline.grasp.antipodal import antipodal_candidates
-    from pipeline.grasp.mujoco_test import GraspTester
+    from pipeline.grasp.trial import GraspTester
 
     out = {}
     for cat in ("box", "mug"):

@@ -26,11 +26,12 @@ from pipeline.bridge.policy import Policy, PolicyConfig
 from pipeline.data.normalize import MinMax, Normalizer
 from pipeline.envs.registry import get_task
 from pipeline.nets import build_net, count_params
-from pipeline.rollout import Window, episode_key, policy_chunk_fn, rollout
+from pipeline.data.windows import WindowSpec
+from pipeline.rollout import episode_key, policy_chunk_fn, rollout
 from pipeline.sources.base import GaussianSource, SourceContext
 
 TASK, OBS, ACT = "adroit-door", 39, 28
-WINDOW = Window(2, 16, 8)
+WINDOW = WindowSpec(2, 16, 8)
 SMALL_UNET = dict(action_dim=ACT, horizon=WINDOW.pred_horizon, cond_dim=WINDOW.obs_horizon * OBS,
                   down_dims=(16, 32, 64), time_embed_dim=32)
 

@@ -7,7 +7,6 @@ from __future__ import annotations
 import errno
 import functools
 import importlib
-import importlib.util
 import os
 import signal
 import sys
@@ -79,8 +78,7 @@ COMMAND_MODULES = ["cli.toy", "cli.data", "cli.sources", "cli.train", "cli.evalu
 def load_commands() -> typer.Typer:
     """Import every command module (each adds its commands to `app`) and return the app."""
     for name in COMMAND_MODULES:
-        if importlib.util.find_spec(name) is not None:
-            importlib.import_module(name)
+        importlib.import_module(name)
     return app
 
 

@@ -47,7 +47,6 @@ def episode_key(seed: int, episode: int) -> int:
 
 # The receding-horizon window (observe obs_horizon, predict pred_horizon, execute
 # action_horizon) is the training windows' spec, with the same bounds.
-Window = WindowSpec
 
 
 def window_from_dict(d: dict) -> WindowSpec:
@@ -205,7 +204,7 @@ class _Slot:
     positions: KeyPositions | None = None
 
 
-def rollout(task, envs: Sequence, chunk_fn: ChunkFn, normalizer: Normalizer, window: Window,
+def rollout(task, envs: Sequence, chunk_fn: ChunkFn, normalizer: Normalizer, window: WindowSpec,
             keys: Sequence[int], hook: RolloutHook | None = None,
             on_episode: Callable[[EpisodeResult], None] | None = None) -> list[EpisodeResult]:
     """Run one episode per key, len(envs) at a time (in waves), and return results in key order.

@@ -138,8 +138,23 @@ def find_dataset(ref: str) -> Path:
     if not (folder / "meta.json").is_file():
         root = datasets_dir()
         known = sorted(p.name for p in root.iterdir() if (p / "meta.json").is_file()) if root.is_dir() else []
-        raise StoreError(f"{folder}: no dataset named {ref!r} (known: {', '.join(known) or 'none'})")
+        raise StoreError(f"{folder}: no dataset named {ref!r} (no meta.json there; known: {', '.join(known) or 'none'})")
     return folder
+
+
+def trained_on(run_config: dict) -> Path | None:
+    """The dataset folder a run was trained on, from its config.json: the path it recorded if
+    the dataset is still there, else the dataset of that name; None when neither is."""
+    path = run_config.get("dataset_path")
+    if path and (Path(str(path)) / "meta.json").is_file():
+        return Path(str(path))
+    name = run_config.get("dataset")
+    if name:
+        try:
+            return find_dataset(str(name))
+        except StoreError:
+            return None
+    return None
 
 
 def find_run(ref: str) -> Path | None:

@@ -235,7 +235,7 @@ def _fmt(x) -> str:
     return "–" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{x:.3f}"
 
 
-def summarise(cfg, df: pl.DataFrame, notes: list[str]) -> tuple[str, dict]:
+def summarize(cfg, df: pl.DataFrame, notes: list[str]) -> tuple[str, dict]:
     """summary.md text and the manifest's headline figures."""
     ks = sorted(cfg.steps)
     K_head = nearest(cfg.steps, cfg.fig_steps)
@@ -276,8 +276,6 @@ def summarise(cfg, df: pl.DataFrame, notes: list[str]) -> tuple[str, dict]:
             v = dd.filter(pl.col("steps") == K_head)["emd_generated"]
             head_t[f"ddim_emd_K{K_head}"] = float(v.mean()) if v.len() else None
         lines += ["", f"EMD between two fresh target draws (the floor a perfect sampler would reach): {floor:.3f}.", ""]
-        if cfg.ddim is False or dd.height == 0:
-            pass
         # Spearman over every BRIDGeR model (each source × interpolant × d × seed) at each K
         rhos = {}
         for k in ks:

@@ -6,15 +6,10 @@ from pathlib import Path
 from pipeline.data.dataset import MCAP_FILE, load_meta, verify_dataset
 from pipeline.data.steps import DataError
 from stages.common import StageError
-from pipeline.store import datasets_dir, runs_dir
+from pipeline.store import find_dataset, datasets_dir, runs_dir
 
 
-def dataset_folder(name: str) -> Path:
-    folder = datasets_dir() / name
-    if not (folder / "meta.json").is_file():
-        known = ", ".join(d["name"] for d in list_datasets()) or "none"
-        raise StageError(f"{folder}: no dataset named {name!r} (known: {known})")
-    return folder
+dataset_folder = find_dataset
 
 
 def _size_bytes(folder: Path) -> int:

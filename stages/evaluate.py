@@ -22,7 +22,6 @@ is (the stage is skipped); any other existing folder needs overwrite=True.
 from __future__ import annotations
 
 import json
-import re
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -32,15 +31,17 @@ import numpy as np
 import torch
 
 from pipeline.bridge.policy import Policy
-from pipeline.sources.ref import source_kind
+from pipeline.sources.ref import ref_slug, source_kind
 from pipeline.checkpoint import CheckpointError, load_run
 from pipeline.data.normalize import MinMax, Normalizer
 from pipeline.envs.registry import TASKS, get_task
 from pipeline.evaluation import run_episodes, summarize
-from pipeline.rollout import EpisodeResult, NonFiniteAction, Window, window_from_dict
+from pipeline.data.windows import WindowSpec
+from pipeline.rollout import EpisodeResult, NonFiniteAction, window_from_dict
 from stages.common import StageError, atomic_dir
 from pipeline.store import device as resolve_device
-from pipeline.store import find_run, datasets_dir, out_path, output_lock, runs_dir
+from pipeline.store import threads as torch_threads
+from pipeline.store import find_dataset, find_run, out_path, output_lock, runs_dir, trained_on
 from pipeline.manifest import make_manifest, manifest_is_current, source_inputs, write_json
 
 SOURCE_METHOD = "source"          # the method column of a bare-source evaluation
@@ -84,7 +85,7 @@ class Target:
     method: str
     source_ref: str
     interpolant: str
-    window: Window
+    window: WindowSpec
     normalizer: Normalizer
     steps: tuple[int, ...]
     run_dir: Path | None = None
@@ -104,13 +105,6 @@ def _task(name: str | None):
         return get_task(name)
     except KeyError as exc:
         raise StageError(f"--task: {exc.args[0]}") from None
-
-
-def _dataset_folder(name: str) -> Path:
-    for candidate in (datasets_dir() / name, Path(name)):
-        if (candidate / "meta.json").is_file():
-            return candidate
-    raise StageError(f"--dataset {name!r}: no meta.json in {datasets_dir() / name} or {Path(name)}")
 
 
 def data_kind(meta: dict | None) -> str | None:
@@ -144,11 +138,11 @@ def _make_source(ref: str, ctx):
         raise StageError(f"source {ref!r}: {exc}") from None
 
 
-def _window(cfg: EvalConfig, default: Window) -> Window:
+def _window(cfg: EvalConfig, default: WindowSpec) -> WindowSpec:
     w = (cfg.obs_horizon or default.obs_horizon, cfg.pred_horizon or default.pred_horizon,
          cfg.action_horizon or default.action_horizon)
     try:
-        return Window(*w)
+        return WindowSpec(*w)
     except ValueError as exc:
         raise StageError(f"--obs-horizon/--pred-horizon/--action-horizon: {exc}") from None
 
@@ -160,19 +154,18 @@ def resolve(cfg: EvalConfig, device: torch.device) -> Target:
     folder = find_run(cfg.target)
     if folder is not None and (folder / "config.json").is_file():
         return _resolve_run(cfg, folder, device)
-    kind = cfg.target.partition(":")[0].partition("+")[0]
-    from pipeline.sources import SOURCE_KINDS  # noqa: PLC0415
+    from pipeline.sources.registry import SOURCE_KINDS, is_source  # noqa: PLC0415
 
-    if kind not in SOURCE_KINDS:
+    if not is_source(cfg.target):
         if folder is not None:
             raise StageError(f"{folder / 'config.json'}: missing (is {folder} a training run?)")
         raise StageError(f"{cfg.target!r}: neither a run folder (in {runs_dir()} or as a path) nor a source "
                          f"(kinds: {', '.join(sorted(SOURCE_KINDS))})")
     task = _task(cfg.task)
-    window = _window(cfg, Window(*getattr(task, "horizons", (2, 16, 8))))
+    window = _window(cfg, WindowSpec(*getattr(task, "horizons", (2, 16, 8))))
     meta, inputs, dataset = None, {}, None
     if cfg.dataset:
-        ds = _dataset_folder(cfg.dataset)
+        ds = find_dataset(cfg.dataset)
         meta, dataset = _read_meta(ds), str(ds)
         try:
             normalizer = Normalizer.from_stats(meta["stats"])
@@ -238,15 +231,8 @@ def _resolve_run(cfg: EvalConfig, folder: Path, device: torch.device) -> Target:
         source = GaussianSource(ctx) if ref == "gaussian" else _make_source(ref, ctx)
     else:  # DDIM starts from N(0, I)
         ref, source = "gaussian", GaussianSource(ctx)
-    meta = None
-    candidates = [Path(str(conf["dataset_path"]))] if conf.get("dataset_path") else []
-    if conf.get("dataset"):
-        candidates += [datasets_dir() / str(conf["dataset"]), Path(str(conf["dataset"]))]
-    if candidates:
-        for candidate in candidates:
-            if (candidate / "meta.json").is_file():
-                meta = _read_meta(candidate)
-                break
+    trained = trained_on(conf)
+    meta = _read_meta(trained) if trained is not None else None
     inputs = {name: folder / name for name in ("model.safetensors", "config.json", "normalizer.json")}
     inputs.update(source_inputs(ref, source))           # the source's code and weights: a0 comes from it
     return Target("run", task, method, ref, policy.cfg.interpolant_label, window, loaded.normalizer,
@@ -254,18 +240,12 @@ def _resolve_run(cfg: EvalConfig, folder: Path, device: torch.device) -> Target:
                   data_kind=conf.get("data_kind") or data_kind(meta), dataset=conf.get("dataset"))
 
 
-def _slug(ref: str) -> str:
-    kind, _, arg = ref.partition(":")
-    stem = Path(arg.split("?")[0]).stem if arg else ""
-    return re.sub(r"[^A-Za-z0-9_.=+-]+", "-", f"{kind}-{stem}" if stem else kind).strip("-")
-
-
 def out_folder(cfg: EvalConfig) -> Path:
     """Where `run(cfg)` writes: --out, else RUN/eval for a run, else $BRIDGER_RUNS/eval-SOURCE."""
     if cfg.out:
         return out_path(cfg.out)
     folder = find_run(cfg.target)
-    return folder / "eval" if folder is not None else runs_dir() / f"eval-{_slug(cfg.target)}"
+    return folder / "eval" if folder is not None else runs_dir() / f"eval-{ref_slug(cfg.target)}"
 
 
 def check_config(cfg: EvalConfig) -> None:
@@ -306,12 +286,8 @@ def _with_threads(cfg: EvalConfig, fn):
     the batches are small, and on a loaded machine OpenMP's barriers make a 2-thread
     LayerNorm of a (3, 32) tensor take ~17 ms instead of ~7 us."""
     device = resolve_device(cfg.device)
-    previous = torch.get_num_threads()
-    torch.set_num_threads(cfg.torch_threads or (1 if device.type == "cpu" else previous))
-    try:
+    with torch_threads(cfg.torch_threads or (1 if device.type == "cpu" else None)):
         return fn(device)
-    finally:
-        torch.set_num_threads(previous)
 
 
 def _run(cfg: EvalConfig, device: torch.device, progress, t_start: float) -> Path:

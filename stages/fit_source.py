@@ -27,7 +27,7 @@ from pipeline.grasp.model import GRASP_WINDOW, grasp_windows, is_grasp
 from pipeline.nets import count_params
 from pipeline.sources.cvae import CvaeTrainConfig, fit_cvae, reconstruction_error, resolve_device, save_cvae
 from stages.common import StageError, atomic_dir
-from pipeline.store import datasets_dir, runs_dir
+from pipeline.store import find_dataset, runs_dir
 from pipeline.manifest import make_manifest, manifest_is_current, write_json
 
 STAGE = "fit-source"
@@ -66,15 +66,6 @@ class FitSourceResult:
     folder: Path
     skipped: bool                           # the run was current; nothing was done
     figures: dict
-
-
-def dataset_folder(name_or_path: str) -> Path:
-    """A dataset name under $BRIDGER_DATASETS, or a path to a dataset folder."""
-    for candidate in (datasets_dir() / name_or_path, Path(name_or_path)):
-        if (candidate / META_FILE).is_file():
-            return candidate
-    raise StageError(f"dataset {name_or_path!r}: no {META_FILE} in {datasets_dir() / name_or_path} "
-                     f"or {Path(name_or_path)} (list datasets with `bridger datasets`)")
 
 
 def _out_folder(cfg: FitSourceConfig, dataset: Path) -> Path:
@@ -132,7 +123,7 @@ def resolved(cfg: FitSourceConfig, meta: dict, dataset: Path) -> dict:
 def run(cfg: FitSourceConfig, progress: Callable[[int, dict], None] | None = None) -> FitSourceResult:
     """Fit the source `cfg.kind` on `cfg.dataset`; `progress(step, row)` follows training."""
     _check(cfg)
-    dataset = dataset_folder(cfg.dataset)
+    dataset = find_dataset(cfg.dataset)
     try:
         meta = load_meta(dataset)
     except DataError as exc:

@@ -28,7 +28,6 @@ Output folder (default RUN/eval, or $BRIDGER_RUNS/eval-grasp-SOURCE), written at
 from __future__ import annotations
 
 import json
-import re
 import time
 from pathlib import Path
 
@@ -39,10 +38,12 @@ import torch
 from pipeline.grasp.evaluation import (RRD_FILE, SCHEMA, SPLITS, GraspRrd, GraspTarget, generate, score,
                                        summarize)
 from pipeline.grasp.model import GRASP_TASK, grasp_normalizer
+from pipeline.sources.ref import ref_slug, source_kind
 from pipeline.training import seed_for
 from stages.common import StageError, atomic_dir
 from pipeline.store import device as resolve_device
-from pipeline.store import datasets_dir, out_path, runs_dir
+from pipeline.store import find_dataset, trained_on
+from pipeline.store import out_path, runs_dir
 from pipeline.manifest import make_manifest, manifest_is_current, write_json
 
 
@@ -55,21 +56,14 @@ def _data_module():
 
 
 def _dataset_folder(name: str | None, conf: dict | None = None) -> Path:
-    candidates = []
+    """--dataset, else the dataset the run was trained on."""
     if name:
-        candidates += [datasets_dir() / name, Path(name)]
-    elif conf:
-        if conf.get("dataset_path"):
-            candidates.append(Path(str(conf["dataset_path"])))
-        if conf.get("dataset"):
-            candidates += [datasets_dir() / str(conf["dataset"]), Path(str(conf["dataset"]))]
-    for c in candidates:
-        if (c / "meta.json").is_file():
-            return c
-    if not candidates:
-        raise StageError("--dataset: a bare grasp source needs the grasp dataset to evaluate on")
-    raise StageError(f"--dataset {name or conf.get('dataset')!r}: no meta.json in "
-                     + " or ".join(str(c) for c in candidates))
+        return find_dataset(name)
+    folder = trained_on(conf or {})
+    if folder is None:
+        raise StageError("--dataset: a bare grasp source needs the grasp dataset to evaluate on" if not conf else
+                         f"--dataset: the run's dataset {conf.get('dataset')!r} is gone; name one with --dataset")
+    return folder
 
 
 def _meta(folder: Path) -> dict:
@@ -156,10 +150,9 @@ def resolve(cfg, device: torch.device) -> GraspTarget:
         inputs.update({"dataset_steps": ds / "steps.parquet", **source_inputs(ref, source)})
         return GraspTarget("run", policy.cfg.method, ref, policy.cfg.interpolant_label, tuple(cfg.steps),
                            loaded.normalizer, ds, meta, source, policy, folder, inputs)
-    from pipeline.sources import SOURCE_KINDS  # noqa: PLC0415
+    from pipeline.sources.registry import SOURCE_KINDS, is_source  # noqa: PLC0415
 
-    kind = cfg.target.partition(":")[0].partition("+")[0]
-    if kind not in SOURCE_KINDS:
+    if not is_source(cfg.target):
         raise StageError(f"{cfg.target!r}: neither a run folder (in {runs_dir()} or as a path) nor a source "
                          f"(kinds: {', '.join(sorted(SOURCE_KINDS))})")
     ds = _dataset_folder(cfg.dataset)
@@ -173,17 +166,12 @@ def resolve(cfg, device: torch.device) -> GraspTarget:
     return GraspTarget("source", "source", cfg.target, "", (0,), normalizer, ds, meta, source, inputs=inputs)
 
 
-def _slug(ref: str) -> str:
-    kind, _, arg = ref.partition(":")
-    return re.sub(r"[^A-Za-z0-9_.=+-]+", "-", f"{kind}-{Path(arg).name}" if arg else kind).strip("-")
-
-
 def out_folder(cfg, target: GraspTarget) -> Path:
     if cfg.out:
         return out_path(cfg.out)
     if target.kind == "run":
         return target.run_dir / "eval"
-    return runs_dir() / f"eval-grasp-{_slug(target.source_ref)}-{target.dataset.name}"
+    return runs_dir() / f"eval-grasp-{ref_slug(target.source_ref)}-{target.dataset.name}"
 
 
 # ---- the stage -----------------------------------------------------------------------------------
@@ -258,7 +246,7 @@ def evaluate(cfg, progress=None, replace_stale: bool = False) -> Path:
         df = pl.DataFrame(rows, schema=SCHEMA, orient="row")
         df.write_parquet(tmp / "episodes.parquet")
         summary = {"task": GRASP_TASK, "method": target.method, "source": target.source_ref,
-                   "source_kind": target.source_ref.partition(":")[0], "interpolant": target.interpolant,
+                   "source_kind": source_kind(target.source_ref), "interpolant": target.interpolant,
                    "target": str(target.run_dir or target.source_ref), "kind": target.kind, "metric": "success",
                    "grasps": cfg.grasps, "seeds": list(cfg.seeds), "splits": list(splits),
                    "objects": len(objects), "dataset": str(target.dataset), "device": str(device),

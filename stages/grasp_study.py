@@ -31,7 +31,7 @@ from typing import Callable
 
 from pipeline.bridge import defaults
 from stages.common import StageError
-from pipeline.store import runs_dir
+from pipeline.store import find_dataset, runs_dir
 from pipeline.manifest import write_json
 
 Log = Callable[[str], None]
@@ -70,17 +70,17 @@ BUDGETS = {
 
 
 @dataclass(frozen=True)
-class Model:
+class GraspModel:
     name: str
     method: str
     source: str | None          # None (ddim), "cvae", "heuristic", "gaussian"
     interpolant: str = "power"
 
 
-MODELS = (Model("bridger-cvae", "bridger", "cvae"), Model("bridger-heuristic", "bridger", "heuristic"),
-          Model("bridger-gaussian", "bridger", "gaussian"),
-          Model("bridger-linear-cvae", "bridger", "cvae", "linear"),
-          Model("ddim", "ddim", None), Model("residual-cvae", "residual", "cvae"))
+MODELS = (GraspModel("bridger-cvae", "bridger", "cvae"), GraspModel("bridger-heuristic", "bridger", "heuristic"),
+          GraspModel("bridger-gaussian", "bridger", "gaussian"),
+          GraspModel("bridger-linear-cvae", "bridger", "cvae", "linear"),
+          GraspModel("ddim", "ddim", None), GraspModel("residual-cvae", "residual", "cvae"))
 BARE = ("cvae", "heuristic", "gaussian")
 DATASET, CVAE = "grasp-procedural", "cvae-grasp"
 
@@ -158,13 +158,13 @@ def _cvae_current(fcfg) -> bool:
     from stages import fit_source  # noqa: PLC0415
     from pipeline.manifest import manifest_is_current  # noqa: PLC0415
 
-    ds = fit_source.dataset_folder(fcfg.dataset)
+    ds = find_dataset(fcfg.dataset)
     return manifest_is_current(fit_source._out_folder(fcfg, ds), fit_source.STAGE,
                                fit_source.resolved(fcfg, load_meta(ds), ds),
                                {"steps": ds / TABLE_FILE, "meta": ds / META_FILE})
 
 
-def _train_cfg(m: Model, b: GraspBudget, cfg: GraspStudyConfig):
+def _train_cfg(m: GraspModel, b: GraspBudget, cfg: GraspStudyConfig):
     from stages import train as train_stage  # noqa: PLC0415
     from pipeline.grasp.model import grasp_train_config  # noqa: PLC0415
 

@@ -24,7 +24,7 @@ from stages.common import StageError, atomic_dir
 from pipeline.store import check_name, datasets_dir, output_lock
 from pipeline.manifest import make_manifest, sha256_file, write_json
 
-SOURCE_KINDS = ("dapg", "minari", "d4rl", "rollout")
+INGEST_KINDS = ("dapg", "minari", "d4rl", "rollout")
 LICENSES = {
     "dapg": "hand_dapg demonstrations, Apache-2.0 (github.com/aravindr93/hand_dapg)",
     "minari": "see the Minari dataset card (D4RL datasets: CC BY 4.0)",
@@ -53,9 +53,9 @@ class IngestConfig:
 
 def parse_source(source: str) -> tuple[str, str]:
     kind, sep, rest = source.partition(":")
-    if not sep or kind not in SOURCE_KINDS or not rest:
+    if not sep or kind not in INGEST_KINDS or not rest:
         raise StageError(f"source {source!r}: expected one of "
-                         f"{', '.join(k + ':...' for k in SOURCE_KINDS)}")
+                         f"{', '.join(k + ':...' for k in INGEST_KINDS)}")
     return kind, rest
 
 

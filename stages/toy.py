@@ -47,7 +47,7 @@ from pipeline.manifest import make_manifest, manifest_is_current, write_json
 from pipeline.metrics import emd
 from pipeline.toy import SOURCES, TARGETS, sample_target
 from pipeline.toy_study import (DDIM_MAX_STEPS, SCHEMA, ModelResult, derive_seed, entity_path, model_specs, nearest,
-                                seeded_generator, summarise, target_entity_path, train_and_evaluate, write_figures)
+                                seeded_generator, summarize, target_entity_path, train_and_evaluate, write_figures)
 from stages.common import StageError, atomic_dir
 
 STAGE = "toy"
@@ -191,7 +191,7 @@ def run(cfg: ToyConfig) -> Path:
             "target", "seed", "method", "source", "interpolant", "gamma_scale", "steps", nulls_last=False)
         df.write_parquet(tmp / "metrics.parquet")
         figures = write_figures(cfg, tmp, results, references, df)
-        summary, headline = summarise(cfg, df, notes)
+        summary, headline = summarize(cfg, df, notes)
         (tmp / "summary.md").write_text(summary + "\n")
         wall = time.perf_counter() - t_start
         headline["wall_s"] = wall

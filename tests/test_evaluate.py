@@ -16,7 +16,8 @@ from pipeline.checkpoint import save_run
 from pipeline.data.normalize import MinMax, Normalizer
 from pipeline.envs.registry import get_task
 from pipeline.nets import build_net
-from pipeline.rollout import RolloutHook, Window, episode_key, roughness, rollout
+from pipeline.data.windows import WindowSpec
+from pipeline.rollout import RolloutHook, episode_key, roughness, rollout
 from stages import evaluate as evaluate_stage
 from tests.cli import invoke
 from pipeline.evaluation import COLUMNS
@@ -79,7 +80,7 @@ class _Record(RolloutHook):
 
 def test_chunks_are_aligned_like_diffusion_policy():
     """Chunk row h holds the value h/100: execute rows To-1 .. To-1+Ha-1, re-plan every Ha steps."""
-    task, window = get_task("adroit-door"), Window(3, 12, 5)
+    task, window = get_task("adroit-door"), WindowSpec(3, 12, 5)
     calls = []
 
     def chunk_fn(obs, keys, callback):

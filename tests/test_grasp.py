@@ -214,7 +214,7 @@ def _top_down(pos):
 
 
 def test_mujoco_box_good_grasp_passes_and_miss_fails():
-    from pipeline.grasp.mujoco_test import GraspTester
+    from pipeline.grasp.trial import GraspTester
 
     tester = GraspTester.box([0.025, 0.025, 0.025], mass=0.1)
     good = _top_down([0, 0, 0])
@@ -234,7 +234,7 @@ def test_mujoco_mesh_hull_in_object_frame(acronym):
     put a finger inside the mug (its hull is solid) are reported as starting in collision."""
     import mujoco
 
-    from pipeline.grasp.mujoco_test import GraspTester
+    from pipeline.grasp.trial import GraspTester
 
     g, mesh = acronym["mug"]
     tester = GraspTester.mesh(mesh, g.mass, decompose=False)
@@ -253,7 +253,7 @@ def test_mujoco_start_clearance_and_slip_rules():
     """A box 78 mm wide leaves 1 mm per open finger: rejected at the start under the default
     2 mm clearance, tested (and held) without it; the slip limit fails a grasp far from the
     centre of mass that lets the object turn in the hand."""
-    from pipeline.grasp.mujoco_test import GraspTestConfig, GraspTester
+    from pipeline.grasp.trial import GraspTestConfig, GraspTester
 
     wide = GraspTester.box([0.039, 0.02, 0.02], mass=0.05)
     r = wide.test(_top_down([0, 0, 0])[None])
@@ -279,7 +279,7 @@ def test_panda_gripper_shape():
     z in [0.0946, 0.1122], 17.5 mm wide; a thin plate below the pads is not touched."""
     import mujoco
 
-    from pipeline.grasp.mujoco_test import GraspTester
+    from pipeline.grasp.trial import GraspTester
 
     t = GraspTester.box([0.01, 0.01, 0.01])
     m, d = t.model, t.data
@@ -303,7 +303,7 @@ def test_agreement_with_acronym_labels_on_the_real_objects(acronym):
     CoACD pieces, cached under ~/.cache/bridger/coacd; the first run decomposes, ~1-2 min).
     Measured with n = 100 (seed 0): mug 68/100 good pass, 91/100 bad fail; table 59/100,
     91/100. The floors here leave room for the smaller sample."""
-    from pipeline.grasp.mujoco_test import GraspTester
+    from pipeline.grasp.trial import GraspTester
 
     for name in ("mug", "table"):
         g, mesh = acronym[name]

@@ -16,7 +16,7 @@ from pipeline.grasp import procedural as P
 from pipeline.grasp.antipodal import antipodal_candidates, antipodal_pairs, sample_grasps
 from pipeline.grasp.decompose import CoacdParams, convex_decomposition
 from pipeline.grasp.heuristic import GRIPPER_DEPTH
-from pipeline.grasp.mujoco_test import GraspTester
+from pipeline.grasp.trial import GraspTester
 from tests.cli import invoke
 
 RERUN = Path(sys.executable).parent / "rerun"
@@ -133,7 +133,7 @@ def test_antipodal_on_a_sphere_width_is_the_diameter_and_frames_are_acronyms():
 
 
 @pytest.mark.parametrize("category", ["box", "sphere", "cylinder"])
-def test_antipodal_grasps_mostly_pass_the_mujoco_test(category):
+def test_antipodal_grasps_mostly_pass_the_trial(category):
     obj = P.make_object(category, seed=0, size_class="medium")
     tester = GraspTester.primitives(obj.parts, obj.mass)
     s = sample_grasps(obj.parts, tester, want=15, seed=0, batch=32)

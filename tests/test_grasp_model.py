@@ -15,8 +15,8 @@ from pipeline.checkpoint import load_run
 from pipeline.data.dataset import build_meta, write_dataset
 from pipeline.data.steps import Episode, Steps
 from pipeline.grasp.heuristic import GRIPPER_DEPTH
-from pipeline.grasp.model import grasp_normalizer, points_to_obs, poses_to_actions
-from pipeline.grasp.mujoco_test import GraspTester
+from pipeline.grasp.model import grasp_normalizer, points_to_obs
+from pipeline.grasp.trial import GraspTester
 from pipeline.grasp.se3 import emd, pose_to_vec
 from pipeline.nets import PointNetEncoder, build_net
 from tests.cli import invoke

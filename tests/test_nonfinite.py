@@ -12,7 +12,8 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from pipeline.rollout import NonFiniteAction, Window, rollout
+from pipeline.data.windows import WindowSpec
+from pipeline.rollout import NonFiniteAction, rollout
 from pipeline.envs.registry import get_task
 from tests.cli import invoke
 from tests.test_evaluate import fake_normalizer, tiny_run
@@ -98,7 +99,7 @@ def test_a_nan_action_stops_the_rollout_before_the_env_steps():
         def chunk_fn(obs, keys, callback=None):
             return np.full((len(keys), 8, 28), np.nan)
         with pytest.raises(NonFiniteAction, match="non-finite action"):
-            rollout(task, [env], chunk_fn, fake_normalizer(), Window(2, 8, 4), [0])
+            rollout(task, [env], chunk_fn, fake_normalizer(), WindowSpec(2, 8, 4), [0])
     finally:
         env.close()
     assert stepped == []

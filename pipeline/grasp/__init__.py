@@ -2,7 +2,7 @@
 MuJoCo grasp test (paper §V grasp generation, Appendix C grasp heuristic) and grasp data.
 
 Modules: ``acronym`` (grasp files, OBJ meshes, surface sampling), ``se3`` (log/exp, pose
-6-vectors, grasp distance, EMD), ``heuristic`` (the Appendix C source), ``mujoco_test``
+6-vectors, grasp distance, EMD), ``heuristic`` (the Appendix C source), ``trial``
 (:class:`GraspTester`), ``decompose`` (CoACD convex pieces, cached), ``procedural``
 (box/cylinder/sphere compositions in eight categories), ``antipodal`` (antipodal grasp
 sampling labelled by the test), ``dataset`` (grasp datasets: ``load_grasp_dataset``,

@@ -11,7 +11,7 @@
    contact line), y = z x x, and the origin placed so the fingertip midpoint (GRIPPER_DEPTH
    along +z) is the contact midpoint, optionally pushed deeper by ``depth_jitter``;
 5. optionally jitter (translation sigma, rotation sigma);
-6. label every candidate with :class:`pipeline.grasp.mujoco_test.GraspTester`.
+6. label every candidate with :class:`pipeline.grasp.trial.GraspTester`.
 
 :func:`antipodal_candidates` does 1-5, :func:`sample_grasps` all six, testing in batches until
 enough grasps pass or the test budget is spent.

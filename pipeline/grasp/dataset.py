@@ -62,7 +62,7 @@ from pipeline.grasp.acronym import AcronymError, Mesh, load_grasps, load_obj
 from pipeline.grasp.acronym import sample_surface as mesh_sample_surface
 from pipeline.grasp.antipodal import AntipodalConfig, sample_grasps
 from pipeline.grasp.heuristic import GRIPPER_DEPTH
-from pipeline.grasp.mujoco_test import FINGER_OPEN, GraspTestConfig, GraspTester
+from pipeline.grasp.trial import FINGER_OPEN, GraspTestConfig, GraspTester
 from pipeline.grasp.se3 import pose_from_vec, pose_to_vec
 
 FPS = 10.0

@@ -3,7 +3,7 @@
 MuJoCo collides a mesh geom as its convex hull, so a mug's opening and handle become solid.
 :func:`convex_decomposition` splits a mesh into convex pieces with CoACD (Wei et al., SIGGRAPH
 2022; ``coacd`` package, seeded) so the grasp test can collide one mesh geom per piece
-(:meth:`pipeline.grasp.mujoco_test.GraspTester.mesh`, the default there).
+(:meth:`pipeline.grasp.trial.GraspTester.mesh`, the default there).
 
 CoACD takes seconds to minutes per object, so pieces are cached: the key is the sha256 of
 the float64 vertices, int64 faces and the CoACD parameters, the value an ``.npz`` holding

@@ -292,10 +292,8 @@ def _ray_part(p: dict, o: np.ndarray, d: np.ndarray):
     else:
         if p["type"] == "box":
             half = s
-            axes = 3
         else:
             half = np.array([np.inf, np.inf, s[1]])
-            axes = 3
         with np.errstate(divide="ignore", invalid="ignore"):
             inv = 1.0 / ld
             ta, tb = (-half - lo) * inv, (half - lo) * inv
@@ -326,7 +324,6 @@ def _ray_part(p: dict, o: np.ndarray, d: np.ndarray):
             rad = ex[:, :2] / s[0]
             nrm[side, :2] = rad[side]
             nrm[~side, 2] = np.sign(ex[~side, 2])
-        del axes
     miss = ~(t0 <= t1)
     t0 = np.where(miss, inf, t0)
     t1 = np.where(miss, -inf, t1)

@@ -8,7 +8,7 @@ import torch
 import torch.nn as nn
 from torch import Tensor
 
-from .common import ACTIVATIONS, TimeEmbedding, as_heads, batch_time, check_inputs, split_heads
+from .common import ACTIVATIONS, TimeEmbedding, as_heads, batch_time, check_inputs
 
 
 @dataclass

@@ -7,7 +7,9 @@
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
+from pathlib import Path
 
 from pipeline.sources.degrade import split_ref
 
@@ -31,8 +33,23 @@ class SourceRef:
         return f"{self.kind}:{self.arg}" if self.arg else self.kind
 
     @property
+    def slug(self) -> str:
+        """The ref for a folder name: "dapg:/x/door-v0.pickle?noise=2" -> "dapg-door-v0"."""
+        stem = Path(self.arg.split("?")[0]).stem if self.arg else ""
+        mods = "".join(f"+{k}={v:g}" for k, v in self.mods)
+        return re.sub(r"[^A-Za-z0-9_.=+-]+", "-", (f"{self.kind}-{stem}" if stem else self.kind) + mods).strip("-")
+
+    @property
     def kind_label(self) -> str:
         return self.kind + "".join(f"+{k}={v:g}" for k, v in self.mods)
+
+
+def ref_slug(text: str) -> str:
+    """SourceRef.slug of `text`, or `text` made safe for a folder name if it does not parse."""
+    try:
+        return SourceRef.parse(text).slug
+    except ValueError:
+        return re.sub(r"[^A-Za-z0-9_.=+-]+", "-", text).strip("-")
 
 
 def source_kind(text: str) -> str:
