@@ -22,9 +22,10 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 # The main job on its embedded default (stages/demo.py), nothing downloaded: scripted-expert
-# demos on AdroitHandDoor-v1 -> CVAE -> BRIDGeR (CVAE, heuristic, Gaussian; ODE sampler) and
-# DDIM at equal size -> evaluate K = 1, 2, 5, 10 -> report. About 13 minutes on 2 CPU cores;
-# each stage is skipped when its manifest is current.
+# demos on AdroitHandDoor-v1 -> CVAE -> BRIDGeR (CVAE and heuristic with N(0, 1) spread,
+# Gaussian) and DDIM (x0-prediction) with the same network -> evaluate K = 1, 2, 5, 10 ->
+# report. About 11 minutes on 2 CPU cores (two stages at a time); each stage is skipped when
+# its manifest is current.
 demo: $(STAMP)
 	$(BRIDGER) demo --out $(OUT)
 

@@ -72,6 +72,23 @@ app = App(
     pretty_exceptions_enable=False,
 )
 
+def _version(value: bool) -> None:
+    if value:
+        from importlib.metadata import PackageNotFoundError, version  # noqa: PLC0415
+        try:
+            v = version("bridger")
+        except PackageNotFoundError:
+            v = "unknown (not installed)"
+        typer.echo(f"bridger {v}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                       help="print the version and exit")) -> None:
+    """BRIDGeR: refine a source policy into the expert's with stochastic interpolants."""
+
+
 COMMAND_MODULES = ["cli.toy", "cli.data", "cli.sources", "cli.train", "cli.evaluate", "cli.demo", "cli.grasp_study", "cli.grasp"]
 
 

@@ -16,8 +16,8 @@ from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, 
                            TimeRemainingColumn)
 
 from cli.app import app
-from stages import train as train_stage
-from stages.common import StageError
+from pipeline.bridge import defaults
+from pipeline.errors import UserError
 
 console = Console()
 
@@ -26,9 +26,9 @@ def _dims(text: str) -> tuple[int, ...]:
     try:
         dims = tuple(int(p) for p in text.split(",") if p.strip())
     except ValueError:
-        raise StageError(f"--down-dims {text!r}: expected a comma list of integers, e.g. 64,128,256") from None
+        raise UserError(f"--down-dims {text!r}: expected a comma list of integers, e.g. 64,128,256") from None
     if not dims or min(dims) < 1:
-        raise StageError(f"--down-dims {text!r}: expected a comma list of positive integers")
+        raise UserError(f"--down-dims {text!r}: expected a comma list of positive integers")
     return dims
 
 
@@ -62,18 +62,18 @@ def train(
     power: int = typer.Option(3, help="m of the power interpolant"),
     gamma_scale: float = typer.Option(0.03, help="d in γ(t) = d·sqrt(2t(1−t))"),
     eps_scale: float = typer.Option(1.0, help="c in ε(t) = c·(1−t) (the SDE sampler's diffusion)"),
-    velocity: str = typer.Option(train_stage.TrainRunConfig.velocity,
+    velocity: str = typer.Option(defaults.VELOCITY,
                                  help="bridger: what the network predicts: target (a1) | decomposed (v) | "
                                       "standard (b) | endpoints (a0, a1)"),
     score: Optional[bool] = typer.Option(None, "--score/--no-score",
                                          help="bridger: train the score head ŝ [default: where the sampler needs it "
                                               "(sde, published) or --gamma-scale >= 0.1]"),
-    times: str = typer.Option(train_stage.TrainRunConfig.times,
+    times: str = typer.Option(defaults.TIMES,
                               help="bridger: training times: uniform (t ~ U(0,1)) | beta (uniform in β(t))"),
-    sampler: str = typer.Option(train_stage.TrainRunConfig.sampler,
+    sampler: str = typer.Option(defaults.SAMPLER,
                                 help="bridger: jump | ode | sde | heun | published (recorded for evaluation; "
                                      "`bridger evaluate --sampler` overrides it; see README)"),
-    prediction: str = typer.Option(train_stage.TrainRunConfig.prediction,
+    prediction: str = typer.Option(defaults.PREDICTION,
                                    help="ddim: what the network predicts: sample (x0) | epsilon | v"),
     net: str = typer.Option("unet", help="unet | mlp (a grasp dataset always trains the pointnet net, "
                                          "window 1/1/1; --hidden/--depth size its MLP)"),
@@ -103,6 +103,8 @@ def train(
 ) -> None:
     """Train a BRIDGeR, DDIM or residual policy; write model.safetensors, config.json,
     normalizer.json, train.parquet and manifest.json under $BRIDGER_RUNS/NAME."""
+    from stages import train as train_stage  # noqa: PLC0415  (torch: only when a command runs)
+
     cfg = train_stage.TrainRunConfig(
         dataset=dataset, method=method, source=source, interpolant=interpolant, power=power,
         gamma_scale=gamma_scale, eps_scale=eps_scale, velocity=velocity, score=score, times=times, sampler=sampler,

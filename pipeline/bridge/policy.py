@@ -47,7 +47,7 @@ class PolicyConfig:
     velocity: str = defaults.VELOCITY
     sampler: str = defaults.SAMPLER   # bridger: "jump" | "ode" | "sde" | "heun" | "published"
     score: bool | None = None         # bridger: train the score head ŝ; None: `default_score`
-    times: str = "uniform"            # bridger: training times, "uniform" in t | "beta" (uniform in β(t))
+    times: str = defaults.TIMES       # bridger: training times, "uniform" in t | "beta" (uniform in β(t))
     ddim: ddim.DDIMConfig = field(default_factory=ddim.DDIMConfig)
 
     def __post_init__(self) -> None:
