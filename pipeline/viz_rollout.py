@@ -16,7 +16,12 @@ Entity layout, one subtree per logged episode (`{prefix}/ep{e}`, e.g. /eval/K5/s
     result               rr.TextDocument at the episode's end
 
 Time-varying data sits on the sequence timelines `env_step` and, for chunks,
-`diffusion_step`. `rollout_blueprint` lays these out; it is sent into the same file.
+`diffusion_step` and `refinement_step`. A viewer shows the latest row at a time value, so on
+`diffusion_step` alone the last chunk hides the others; `refinement_step` counts every
+(chunk, k) of an episode in order (chunk i's k-th intermediate at Σ_{j<i}(K_j + 1) + k), so
+scrubbing it plays each planned chunk's refinement in turn, and each row also carries the
+chunk's `env_step` and `diffusion_step`. `rollout_blueprint` lays these out; it is sent into
+the same file.
 No viewer is ever spawned.
 """
 from __future__ import annotations
@@ -34,6 +39,7 @@ from pipeline.rollout import EpisodeResult, RolloutHook  # noqa: E402
 
 ENV_TIMELINE = "env_step"
 DIFFUSION_TIMELINE = "diffusion_step"
+REFINEMENT_TIMELINE = "refinement_step"
 _POINT_COLOURS = {"palm": (230, 120, 30), "gripper": (230, 120, 30), "handle": (40, 160, 60),
                   "object": (40, 160, 60), "target": (200, 40, 40)}
 
@@ -85,6 +91,7 @@ class RerunRolloutHook(RolloutHook):
                  camera_every: int = 0):
         self.rec, self.paths, self.camera_every = rec, dict(episodes), int(camera_every)
         self.palm_path: dict[int, list[np.ndarray]] = {}
+        self.refined: dict[int, int] = {}          # intermediates logged so far, per episode
         self.cameras: dict[int, Camera | None] = {}
         names = [f"a{j}" for j in range(action_dim)]
         for path in self.paths.values():
@@ -95,20 +102,24 @@ class RerunRolloutHook(RolloutHook):
     def wants(self, key: int) -> bool:
         return key in self.paths
 
-    def _at(self, env_step: int, diffusion_step: int | None = None) -> None:
+    def _at(self, env_step: int, diffusion_step: int | None = None, refinement: int | None = None) -> None:
         self.rec.reset_time()
         self.rec.set_time(ENV_TIMELINE, sequence=int(env_step))
         if diffusion_step is not None:
             self.rec.set_time(DIFFUSION_TIMELINE, sequence=int(diffusion_step))
+        if refinement is not None:
+            self.rec.set_time(REFINEMENT_TIMELINE, sequence=int(refinement))
 
     def on_reset(self, key, obs, positions):
         self.palm_path[key] = []
+        self.refined[key] = 0
         self._log_positions(key, -1, positions)
 
     def on_chunk(self, key, env_step, intermediates, executed):
         path = self.paths[key]
         for k, t, a in intermediates:
-            self._at(env_step, k)
+            self._at(env_step, k, self.refined.get(key, 0))
+            self.refined[key] = self.refined.get(key, 0) + 1
             a32 = a.astype(np.float32)
             self.rec.log(f"{path}/chunk/intermediate",
                          rr.Tensor(a32, dim_names=["horizon", "action"]))

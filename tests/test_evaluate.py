@@ -151,6 +151,17 @@ def _rrd_index_values(rrd: Path, entity: str, index: str) -> set[int]:
         return set(table.column(index).to_pylist())
 
 
+def _rrd_rows(rrd: Path, entity: str, timelines: tuple[str, ...]) -> list[tuple]:
+    """Every row logged to `entity`, as its values on `timelines` (rerun's chunk reader)."""
+    from rerun.chunk import RrdReader
+    rows = []
+    for chunk in RrdReader(str(rrd)).stream().to_chunks():
+        if chunk.entity_path == entity and set(timelines) <= set(chunk.timeline_names):
+            batch = chunk.to_record_batch()
+            rows += list(zip(*(batch.column(t).to_pylist() for t in timelines)))
+    return rows
+
+
 def _entities(rrd: Path) -> set[str]:
     from rerun.chunk import RrdReader
     return {chunk.entity_path for chunk in RrdReader(str(rrd)).stream().to_chunks()}
@@ -202,6 +213,10 @@ def test_cli_evaluates_a_tiny_run_end_to_end(workdirs):
         assert {f"{base}/{e}" for e in ("chunk/intermediate", "chunk/source", "action", "reward", "success",
                                         "scene/palm", "scene/handle", "scene/target")} <= ents
         assert _rrd_index_values(rrd, f"{base}/chunk/intermediate", "diffusion_step") == set(range(k + 1))
+        # every planned chunk's K + 1 intermediates, in order on the refinement_step timeline:
+        # the tiny run executes 4 of 8: 200 steps are 50 chunks, planned at env steps 0, 4, ..., 196
+        rows = _rrd_rows(rrd, f"{base}/chunk/intermediate", ("refinement_step", "env_step", "diffusion_step"))
+        assert sorted(rows) == [((k + 1) * c + j, 4 * c, j) for c in range(50) for j in range(k + 1)]
         assert _rrd_index_values(rrd, f"{base}/action", "env_step") == set(range(200))
     assert not any("ep1" in e or "seed1" in e for e in ents)
     from rerun.chunk import RrdReader
