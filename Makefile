@@ -48,7 +48,7 @@ bench: $(STAMP)
 clean:
 	rm -rf $(VENV) *.egg-info
 
-.PHONY: demo-door paper-door-human paper-adroit-expert paper-grasp
+.PHONY: demo-door paper-door-human paper-adroit-expert paper-grasp paper-datasize
 demo-door: demo
 
 # The paper's Table I setting: the 25 DAPG human door demos; BRIDGeR (CVAE, heuristic,
@@ -64,6 +64,11 @@ paper-door-human: $(STAMP)
 # action noise): BRIDGeR (CVAE power and linear, heuristic on door/hammer, Gaussian),
 # residual and DDIM at K = 5, 20, 80. BUDGET as above.
 POLICIES ?= ../shared/data/adroit/dapg_policies
+# The paper's data-size figure: door, BRIDGeR (CVAE, heuristic), residual, DDIM on 1,250 /
+# 2,500 / 5,000 windows of the human demos, K = 80 (stages/datasize.py).
+paper-datasize: $(STAMP)
+	$(BRIDGER) datasize --demos $(DEMOS) --budget $(BUDGET) --out runs/paper-datasize-$(BUDGET)
+
 paper-adroit-expert: $(STAMP)
 	$(BRIDGER) demo --setting adroit-expert --policies $(POLICIES) --budget $(BUDGET) --out runs/paper-adroit-expert-$(BUDGET)
 

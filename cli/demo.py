@@ -29,6 +29,14 @@ def _progress():
         yield start, bar.console
 
 
+def _ints(option: str, text: str) -> tuple[int, ...]:
+    from pipeline.errors import UserError  # noqa: PLC0415
+    try:
+        return tuple(int(p) for p in text.split(",") if p.strip())
+    except ValueError:
+        raise UserError(f"{option} {text!r}: expected a comma list of integers") from None
+
+
 @app.command("demo")
 def demo(
     out: Optional[str] = typer.Option(None, "--out", help="output folder [default: $BRIDGER_RUNS/demo-door[-BUDGET]]"),
@@ -53,6 +61,12 @@ def demo(
                                         "more than 1 is slower on a loaded machine"),
     workers: Optional[int] = typer.Option(None, help="independent stages (trainings, evaluations) run side by "
                                                      "side, this many at a time [default: one per core]"),
+    data_size: Optional[str] = typer.Option(None, help="train the CVAE and every model on this many windows "
+                                                       "(spread over the data): small (1250) | medium (2500) | "
+                                                       "large (5000) | a number [default: all]"),
+    steps: Optional[str] = typer.Option(None, help="K to evaluate, comma list [default: the budget's]"),
+    models: Optional[str] = typer.Option(None, help="which columns, comma list of e.g. bridger-power-cvae, "
+                                                    "residual-cvae, ddim [default: the setting's all]"),
     overwrite: bool = typer.Option(False, help="redo every stage even where its manifest is current"),
 ) -> None:
     """Collect demonstrations, fit the CVAE, train BRIDGeR (CVAE, heuristic, Gaussian) and
@@ -63,7 +77,10 @@ def demo(
     cfg = stage.DemoConfig(out=out, budget=budget, setting=setting, demos=demos, policies=policies,
                            tasks=tuple(t.strip() for t in tasks.split(",") if t.strip()), sampler=sampler,
                            velocity=velocity, prediction=prediction, gamma_scale=gamma_scale, eps_scale=eps_scale,
-                           device=device, threads=threads, workers=workers, overwrite=overwrite)
+                           device=device, threads=threads, workers=workers, data_size=data_size,
+                           steps=None if steps is None else _ints("--steps", steps),
+                           models=None if models is None else tuple(m.strip() for m in models.split(",") if m.strip()),
+                           overwrite=overwrite)
     with _progress() as (start, bar_console):
         result = stage.run(cfg, log=lambda line: bar_console.print(line), start=start)
     done = [k for k, v in result.skipped.items() if v]
@@ -73,3 +90,29 @@ def demo(
     console.print(f"table:   {result.table}")
     console.print(f"plot:    {result.plot}")
     console.print(f"rerun:   {result.rerun}  (open with `bridger view {result.rerun}`)")
+
+
+@app.command("datasize")
+def datasize(
+    demos: str = typer.Option(..., help="the DAPG door demonstrations pickle (door-v0_demos.pickle)"),
+    out: Optional[str] = typer.Option(None, "--out", help="report folder [default: $BRIDGER_RUNS/paper-datasize"
+                                                          "[-BUDGET]]; each size's run goes beside it as OUT-SIZE"),
+    budget: str = typer.Option("default", help="the door-human setting's budget: tiny | default | paper"),
+    sizes: str = typer.Option("small,medium,large", help="data sizes, comma list"),
+    steps: int = typer.Option(80, help="the K of the figure"),
+    device: str = typer.Option("auto", help="auto | cpu | cuda | cuda:N"),
+    threads: int = typer.Option(1, help="torch CPU threads for fitting and training"),
+    workers: Optional[int] = typer.Option(None, help="stages side by side [default: one per core]"),
+    overwrite: bool = typer.Option(False, help="redo every stage even where its manifest is current"),
+) -> None:
+    """The paper's data-size figure on door: BRIDGeR (CVAE, heuristic), residual and DDIM trained
+    on 1,250 / 2,500 / 5,000 windows of the human demos, success at K = 80 beside the paper's."""
+    from stages import datasize as stage  # noqa: PLC0415
+
+    cfg = stage.DataSizeConfig(demos=demos, out=out, budget=budget, steps=steps, device=device, threads=threads,
+                               workers=workers, overwrite=overwrite,
+                               sizes=tuple(s.strip() for s in sizes.split(",") if s.strip()))
+    with _progress() as (start, bar_console):
+        folder = stage.run(cfg, log=lambda line: bar_console.print(line), start=start)
+    console.print(f"report:  {folder / 'report.md'}")
+    console.print(f"plot:    {folder / 'datasize.png'}")

@@ -17,6 +17,10 @@ EXPERT_TASKS = ("adroit-door", "adroit-hammer", "adroit-pen", "adroit-relocate")
 HEURISTIC_TASKS = ("adroit-door", "adroit-hammer")   # pipeline/sources/heuristic.py
 COLLECT_SEED = 1_000_000           # reset seed of the first demonstration episode
 EXPERT_FILES = ("pipeline/sources/scripted.py", "pipeline/sources/_adroit.py")
+# The paper's Adroit data sizes (§V-B, App. D): small / medium / large = 1,250 / 2,500 / 5,000
+# "sequences", which we read as training windows (one observation window and the action chunk
+# that follows it: what one training example is), drawn evenly over the data (windows.spread_choice).
+DATA_SIZES = {"small": 1250, "medium": 2500, "large": 5000}
 
 
 
@@ -92,11 +96,16 @@ class Model:
     source: str | None                      # cvae | heuristic | gaussian [+noise=S] | None (ddim)
     interpolant: str = "power"              # bridger: power (m = 3) | linear
 
-    def name(self, prefix: str) -> str:
+    @property
+    def key(self) -> str:
+        """The column's name without a prefix: "bridger-power-cvae", "residual-cvae", "ddim"."""
         if self.method == "ddim":
-            return f"{prefix}-ddim"
+            return "ddim"
         interp = f"-{self.interpolant}" if self.method == "bridger" else ""
-        return f"{prefix}-{self.method}{interp}-{slug(self.source)}"
+        return f"{self.method}{interp}-{slug(self.source)}"
+
+    def name(self, prefix: str) -> str:
+        return f"{prefix}-{self.key}"
 
     def source_ref(self, cvae_run: str) -> str | None:
         """The source ref the model trains from: "cvae" names the setting's CVAE run."""

@@ -32,7 +32,7 @@ from pipeline.analysis.tables import load as load_evaluations
 from pipeline.bridge.ddim import DDIMConfig
 from pipeline.bridge.policy import PolicyConfig
 from pipeline.manifest import make_manifest, manifest_is_current, write_json
-from pipeline.settings import (BARE_SOURCES, BUDGETS, COLLECT_SEED, EXPERT_FILES, EXPERT_TASKS, HEURISTIC_TASKS,
+from pipeline.settings import (BARE_SOURCES, BUDGETS, COLLECT_SEED, DATA_SIZES, EXPERT_FILES, EXPERT_TASKS, HEURISTIC_TASKS,
                                MODELS, SETTINGS, TASK, Budget, Model, is_heuristic, models_for, slug, source_ref)
 from pipeline.store import datasets_dir, runs_dir
 from pipeline.store import threads as torch_threads
@@ -72,6 +72,12 @@ class DemoConfig:
     # independent stages (the trainings, the evaluations) run side by side, this many at a
     # time, each with `threads` torch threads (None: one per core)
     workers: int | None = None
+    # the paper's data-size axis: train every model (and the CVAE) on this many windows of the
+    # data, spread evenly over it: small | medium | large (settings.DATA_SIZES) or a number;
+    # None: all of them. Runs get the size in their names; the dataset is shared.
+    data_size: str | None = None
+    steps: tuple[int, ...] | None = None    # K evaluated [default: the budget's]
+    models: tuple[str, ...] | None = None   # which of the setting's columns (Model.key) [default: all]
     overwrite: bool = False
 
 
@@ -105,18 +111,52 @@ def budget_of(cfg: DemoConfig) -> Budget:
     budgets = BUDGETS[cfg.setting]
     if cfg.budget not in budgets:
         raise StageError(f"--budget {cfg.budget!r}: expected one of {', '.join(budgets)} for {cfg.setting}")
-    return budgets[cfg.budget]
+    b = budgets[cfg.budget]
+    if cfg.steps is not None:
+        if not cfg.steps or min(cfg.steps) < 1 or len(set(cfg.steps)) != len(cfg.steps):
+            raise StageError(f"--steps {cfg.steps}: expected distinct K >= 1")
+        b = replace(b, steps=tuple(cfg.steps))
+    return b
+
+
+def windows_of(cfg: DemoConfig) -> int | None:
+    """The number of training windows --data-size asks for (None: all)."""
+    if cfg.data_size is None:
+        return None
+    if cfg.data_size in DATA_SIZES:
+        return DATA_SIZES[cfg.data_size]
+    if not cfg.data_size.isdigit() or int(cfg.data_size) < 1:
+        raise StageError(f"--data-size {cfg.data_size!r}: expected {' | '.join(DATA_SIZES)} or a number of windows")
+    return int(cfg.data_size)
+
+
+def models_of(cfg: DemoConfig, task: str) -> tuple[Model, ...]:
+    models = models_for(cfg.setting, task)
+    if cfg.models is None:
+        return models
+    known = {m.key for m in MODELS[cfg.setting]}
+    bad = [k for k in cfg.models if k not in known]
+    if bad or not cfg.models:
+        raise StageError(f"--models: {bad[0] if bad else 'none given'}; {cfg.setting} has {', '.join(sorted(known))}")
+    return tuple(m for m in models if m.key in cfg.models)
+
+
+def data_prefix_of(cfg: DemoConfig) -> str:
+    """The dataset's name (shared by every data size)."""
+    return f"demo-{cfg.setting}" + ("" if cfg.budget == "default" else f"-{cfg.budget}")
 
 
 def prefix_of(cfg: DemoConfig) -> str:
-    return f"demo-{cfg.setting}" + ("" if cfg.budget == "default" else f"-{cfg.budget}")
+    """The prefix of the CVAE's, the models' and the evaluations' names."""
+    return data_prefix_of(cfg) + ("" if cfg.data_size is None else f"-{cfg.data_size}")
 
 
 def out_folder(cfg: DemoConfig) -> Path:
     if cfg.out:
         return Path(cfg.out)
     base = {"door-scripted": "demo-door", "door-human": "demo-door-human"}.get(cfg.setting, f"demo-{cfg.setting}")
-    return runs_dir() / (base + ("" if cfg.budget == "default" else f"-{cfg.budget}"))
+    return runs_dir() / (base + ("" if cfg.budget == "default" else f"-{cfg.budget}")
+                         + ("" if cfg.data_size is None else f"-{cfg.data_size}"))
 
 
 # ---- 1. demonstrations ---------------------------------------------------------------------------
@@ -218,8 +258,8 @@ def _counter(set_done: Callable[[int], None]) -> Callable[[int], None]:
 
 # ---- 2. the CVAE ---------------------------------------------------------------------------------
 def fit_cvae(dataset: str, name: str, b: Budget, device: str, threads: int | None, overwrite: bool, log: Log,
-             start: Start) -> tuple[Path, bool, dict]:
-    cfg = fit_stage.FitSourceConfig(dataset=dataset, out=name, obs_horizon=b.obs_horizon,
+             start: Start, windows: int | None = None) -> tuple[Path, bool, dict]:
+    cfg = fit_stage.FitSourceConfig(dataset=dataset, out=name, windows=windows, obs_horizon=b.obs_horizon,
                                     pred_horizon=b.pred_horizon, action_horizon=b.action_horizon,
                                     steps=b.cvae_steps, batch_size=b.batch_size,
                                     hidden=b.cvae_hidden, device=device, overwrite=overwrite)
@@ -241,7 +281,7 @@ def train_config(m: Model, dataset: str, cvae_run: str, name: str, b: Budget, cf
         prediction=cfg.prediction, net=b.net,
         down_dims=b.down_dims, hidden=b.hidden, depth=b.depth, obs_horizon=b.obs_horizon,
         pred_horizon=b.pred_horizon, action_horizon=b.action_horizon, steps=b.train_steps,
-        batch_size=b.batch_size, lr=b.lr,
+        batch_size=b.batch_size, lr=b.lr, windows=windows_of(cfg),
         warmup_steps=b.warmup_steps, seed=seed, log_every=max(1, min(10, b.train_steps // 10)),
         checkpoint_every=max(b.train_steps, 1), device=cfg.device, threads=cfg.threads, out=name)
 
@@ -272,32 +312,36 @@ def run(cfg: DemoConfig, log: Log | None = None, start: Start | None = None) -> 
     if workers < 1:
         raise StageError(f"--workers {workers}: must be at least 1")
     tasks = tasks_of(cfg)
+    windows = windows_of(cfg)
+    for task in tasks:
+        models_of(cfg, task)
     if cfg.setting == "adroit-expert":
         for task in tasks:               # every policy present before any work starts
             expert_policy(cfg.policies, task)
     for task in tasks:
-        tprefix = prefix if cfg.setting != "adroit-expert" else f"{prefix}-{task.removeprefix('adroit-')}"
+        per_task = "" if cfg.setting != "adroit-expert" else f"-{task.removeprefix('adroit-')}"
+        dprefix, tprefix = data_prefix_of(cfg) + per_task, prefix + per_task
         # 1. data
         if cfg.setting == "door-scripted":
-            dataset, skipped["collect"] = timed("collect", collect_scripted, tprefix, b, cfg.overwrite, log, start)
+            dataset, skipped["collect"] = timed("collect", collect_scripted, dprefix, b, cfg.overwrite, log, start)
         elif cfg.setting == "door-human":
-            dataset, skipped["ingest"] = timed("ingest", ingest_human, tprefix, cfg.demos, cfg.overwrite, log,
+            dataset, skipped["ingest"] = timed("ingest", ingest_human, dprefix, cfg.demos, cfg.overwrite, log,
                                                start)
         else:
             label = f"ingest {task}"
-            dataset, skipped[label] = timed(label, ingest_expert, tprefix, task, expert_policy(cfg.policies, task),
+            dataset, skipped[label] = timed(label, ingest_expert, dprefix, task, expert_policy(cfg.policies, task),
                                             b, cfg.overwrite, log, start)
         data_meta = json.loads((dataset / "meta.json").read_text())
         # 2. the CVAE
         cvae_name = f"{tprefix}-cvae"
         label = "fit-source" if len(tasks) == 1 else f"fit-source {task}"
         _, skipped[label], cvae_figs = timed(label, fit_cvae, dataset.name, cvae_name, b, cfg.device,
-                                             cfg.threads, cfg.overwrite, log, start)
+                                             cfg.threads, cfg.overwrite, log, start, windows)
         metas[task] = (data_meta, dataset, cvae_figs)
         # 3. training, then 4. evaluation: independent stages, `workers` at a time
         runs = {}
         todo = []
-        for m in models_for(cfg.setting, task):
+        for m in models_of(cfg, task):
             tcfg = train_config(m, dataset.name, cvae_name, m.name(tprefix), b, cfg)
             label = f"train {m.name(tprefix)}"
             runs[m] = runs_dir() / tcfg.out
@@ -326,7 +370,8 @@ def run(cfg: DemoConfig, log: Log | None = None, start: Start | None = None) -> 
                 pred_horizon=b.pred_horizon, action_horizon=b.action_horizon, **common)
         evals += jobs.evaluate_all(ecfgs, workers, skipped, walls, log, start)
     rerun_k = max([k for k in b.steps if k <= 5] or [min(b.steps)])
-    rerun_run = runs_all[tasks[0]][next(m for m in MODELS[cfg.setting] if m.method == "bridger")]
+    first = runs_all[tasks[0]]
+    rerun_run = first[next((m for m in first if m.method == "bridger"), next(iter(first)))]
     rcfg = evaluate_stage.EvalConfig(target=str(rerun_run), steps=(rerun_k,), episodes=b.rerun_episodes,
                                      seeds=(b.seeds[0],), envs=b.rerun_episodes, rerun=True,
                                      rerun_episodes=b.rerun_episodes, out=f"{prefix}-rerun", device=cfg.device,

@@ -174,3 +174,46 @@ def test_tiny_demo_gives_the_same_numbers_one_or_two_at_a_time(tmp_path, monkeyp
         assert res.exit_code == 0, res.output
         stats[workers] = json.loads((root / "demo" / "stats.json").read_text())
     assert stats[1]["cells"] == stats[2]["cells"] and stats[1]["headline"] == stats[2]["headline"]
+
+
+@pytest.mark.slow
+def test_datasize_trains_on_the_asked_windows_and_reports_beside_the_paper(shared_data, workdirs):
+    """`bridger datasize`: each size is a door-human demo run whose CVAE and models trained on
+    exactly that many windows; the report has our cell (from that run's stats.json) and the
+    paper's number for every column."""
+    from stages.datasize import PAPER_DOOR_K80
+    _, runs = workdirs
+    out = runs / "ds"
+    res = CliRunner().invoke(load_commands(), ["datasize", "--demos", str(shared_data / "adroit" / "door-v0_demos.pickle"),
+                                               "--budget", "tiny", "--sizes", "small", "--steps", "2",
+                                               "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    for run in ("demo-door-human-tiny-small-cvae", "demo-door-human-tiny-small-ddim",
+                "demo-door-human-tiny-small-bridger-power-heuristic", "demo-door-human-tiny-small-residual-cvae"):
+        manifest = json.loads((runs / run / "manifest.json").read_text())
+        assert manifest["config"]["windows"] == 1250 and manifest["figures"]["windows"] == 1250, run
+    assert not (runs / "demo-door-human-tiny-small-bridger-linear-cvae").exists()   # only the figure's columns
+    data = json.loads((out / "datasize.json").read_text())
+    stats = json.loads((runs / "ds-small" / "stats.json").read_text())
+    for row in data["rows"]:
+        cell = next(c for c in stats["cells"] if (c["method"], c["source"], c["K"]) == (row["method"], row["source"], 2))
+        assert row["mean"] == cell["seed_mean"] and row["episodes"] == cell["episodes"] == 2
+        assert (row["paper_mean"], row["paper_std"]) == PAPER_DOOR_K80["small"][(row["method"], row["source"])]
+    report = (out / "report.md").read_text()
+    assert "(paper 0.14 ± 0.14)" in report and (out / "datasize.png").stat().st_size > 0
+    again = CliRunner().invoke(load_commands(), ["datasize", "--demos", str(shared_data / "adroit" / "door-v0_demos.pickle"),
+                                                 "--budget", "tiny", "--sizes", "small", "--steps", "2",
+                                                 "--out", str(out)])
+    assert again.exit_code == 0 and "is current, skipped" in again.output
+
+
+@pytest.mark.parametrize("args, message", [
+    (["demo", "--data-size", "huge"], "--data-size"),
+    (["demo", "--models", "nope"], "--models"),
+    (["demo", "--steps", "0"], "--steps"),
+    (["datasize", "--demos", "x", "--sizes", "huge"], "--sizes"),
+])
+def test_data_size_bad_input_exits_2(workdirs, args, message):
+    res = CliRunner().invoke(load_commands(), [*args, "--budget", "tiny"])
+    assert res.exit_code == 2, res.output
+    assert message in res.output

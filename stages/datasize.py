@@ -1,0 +1,168 @@
+"""Stage `datasize`: the paper's data-size figure (Fig. "success under different training data
+size", door, k = 80): the door-human setting's BRIDGeR (CVAE and heuristic, Power3), residual
+(CVAE) and DDIM, each trained on small / medium / large = 1,250 / 2,500 / 5,000 windows of the
+25 DAPG human demonstrations (pipeline/settings.DATA_SIZES), evaluated at K = 80.
+
+    run(DataSizeConfig(demos="door-v0_demos.pickle"))  # -> $BRIDGER_RUNS/paper-datasize/report.md
+
+Each size is one `bridger demo --setting door-human --data-size SIZE` run (stages/demo.py),
+written beside the report as OUT-SIZE/ and skipped when current; this stage gathers their
+cells into report.md (ours and the paper's, mean ± std over seeds), datasize.json and
+datasize.png.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable
+
+from pipeline.analysis.tables import column_label
+from pipeline.manifest import make_manifest, manifest_is_current, write_json
+from pipeline.settings import DATA_SIZES
+from pipeline.store import runs_dir
+from stages import demo as demo_stage
+from stages.common import StageError, atomic_dir
+
+# (method, source kind) of the figure's lines, as Model.key
+MODELS = ("bridger-power-cvae", "bridger-power-heuristic", "residual-cvae", "ddim")
+COLUMNS = (("bridger", "cvae"), ("bridger", "heuristic"), ("residual", "cvae"), ("ddim", "gaussian"))
+
+# The paper's door success at k = 80 (mean ± std over 3 seeds) for each data size, from its
+# appendix Tables (table:full_d4rl_franka_{small,medium,large}_main, Door block, k = 80 row).
+PAPER_DOOR_K80 = {
+    "small": {("bridger", "cvae"): (0.14, 0.14), ("bridger", "heuristic"): (0.00, 0.00),
+              ("residual", "cvae"): (0.00, 0.00), ("ddim", "gaussian"): (0.00, 0.00)},
+    "medium": {("bridger", "cvae"): (0.18, 0.13), ("bridger", "heuristic"): (0.08, 0.06),
+               ("residual", "cvae"): (0.16, 0.11), ("ddim", "gaussian"): (0.00, 0.00)},
+    "large": {("bridger", "cvae"): (0.50, 0.14), ("bridger", "heuristic"): (0.63, 0.08),
+              ("residual", "cvae"): (0.04, 0.06), ("ddim", "gaussian"): (0.05, 0.02)},
+}
+
+Log = Callable[[str], None]
+
+
+@dataclass
+class DataSizeConfig:
+    demos: str | None = None                # the DAPG door demonstrations pickle
+    out: str | None = None                  # default: $BRIDGER_RUNS/paper-datasize[-BUDGET]
+    budget: str = "default"                 # the door-human setting's budget (tiny for a try)
+    sizes: tuple[str, ...] = tuple(DATA_SIZES)
+    steps: int = 80                         # the K of the figure
+    device: str = "auto"
+    threads: int | None = 1
+    workers: int | None = None
+    overwrite: bool = False
+
+
+def out_folder(cfg: DataSizeConfig) -> Path:
+    if cfg.out:
+        return Path(cfg.out)
+    return runs_dir() / ("paper-datasize" + ("" if cfg.budget == "default" else f"-{cfg.budget}"))
+
+
+def _cell(stats: dict, col: tuple[str, str], k: int) -> dict | None:
+    for c in stats["cells"]:
+        if (c["method"], c["source"], c["K"]) == (*col, k) and (c["method"] != "bridger"
+                                                             or str(c["interpolant"]).startswith("power")):
+            return c
+    return None
+
+
+def run(cfg: DataSizeConfig, log: Log | None = None, start=None) -> Path:
+    log = log or (lambda _line: None)
+    bad = [s for s in cfg.sizes if s not in DATA_SIZES]
+    if bad or not cfg.sizes:
+        raise StageError(f"--sizes: {bad[0] if bad else 'none given'}; expected some of {', '.join(DATA_SIZES)}")
+    if cfg.steps < 1:
+        raise StageError(f"--steps {cfg.steps}: must be at least 1")
+    t0 = time.perf_counter()
+    out = out_folder(cfg)
+    stats, folders = {}, {}
+    for size in cfg.sizes:
+        log(f"== data size {size}: {DATA_SIZES[size]} windows")
+        dcfg = demo_stage.DemoConfig(out=str(out.parent / f"{out.name}-{size}"), budget=cfg.budget,
+                                     setting="door-human", demos=cfg.demos, data_size=size, steps=(cfg.steps,),
+                                     models=MODELS, device=cfg.device, threads=cfg.threads, workers=cfg.workers,
+                                     overwrite=cfg.overwrite)
+        res = demo_stage.run(dcfg, log=log, start=start)
+        folders[size] = res.folder
+        stats[size] = json.loads((res.folder / "stats.json").read_text())
+    inputs = {f"stats-{size}": folders[size] / "stats.json" for size in cfg.sizes}
+    config = {k: v for k, v in asdict(cfg).items() if k not in ("overwrite", "workers")}
+    if not cfg.overwrite and manifest_is_current(out, "datasize", config, inputs) and (out / "report.md").is_file():
+        log(f"datasize: {out} is current, skipped")
+        return out
+    rows = []
+    for col in COLUMNS:
+        for size in cfg.sizes:
+            c = _cell(stats[size], col, cfg.steps)
+            paper = PAPER_DOOR_K80[size].get(col)
+            rows.append({"method": col[0], "source": col[1], "size": size, "windows": DATA_SIZES[size],
+                         "mean": None if c is None else c["seed_mean"], "std": None if c is None else c["seed_std"],
+                         "successes": None if c is None else c["successes"],
+                         "episodes": None if c is None else c["episodes"],
+                         "paper_mean": paper[0] if paper else None, "paper_std": paper[1] if paper else None})
+    with atomic_dir(out, overwrite=True) as tmp:
+        write_json(tmp / "datasize.json", {"K": cfg.steps, "rows": rows, "runs": {s: str(f) for s, f in folders.items()}})
+        _plot(rows, cfg, tmp / "datasize.png")
+        (tmp / "report.md").write_text(_report(rows, cfg, folders))
+        write_json(tmp / "manifest.json", make_manifest("datasize", config, inputs=inputs,
+                                                        wall_s=time.perf_counter() - t0))
+    log(f"datasize: {out / 'report.md'}")
+    return out
+
+
+def _fmt(mean, std) -> str:
+    return "-" if mean is None else f"{mean:.2f} ± {std:.2f}"
+
+
+def _report(rows: list[dict], cfg: DataSizeConfig, folders: dict) -> str:
+    sizes = list(cfg.sizes)
+    head = "| column | " + " | ".join(f"{s} ({DATA_SIZES[s]:,} windows)" for s in sizes) + " |"
+    lines = [f"# Success against training data size: door, K = {cfg.steps} ({cfg.budget} budget)", "",
+             "Mean ± std over evaluation seeds of the per-seed success rate; the paper's number (its "
+             "appendix tables, 3 seeds × 100 episodes) in parentheses.", "", head,
+             "|---|" + "---|" * len(sizes)]
+    for col in COLUMNS:
+        cells = []
+        for s in sizes:
+            r = next(r for r in rows if (r["method"], r["source"], r["size"]) == (*col, s))
+            paper = "" if r["paper_mean"] is None else f" (paper {_fmt(r['paper_mean'], r['paper_std'])})"
+            n = "" if r["successes"] is None else f" [{r['successes']}/{r['episodes']}]"
+            cells.append(_fmt(r["mean"], r["std"]) + n + paper)
+        label = column_label((col[0], col[1], "power3" if col[0] == "bridger" else ""))
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    lines += ["", "![success against data size](datasize.png)", "",
+              "Each size's full report (every cell, standard errors, how the numbers were made): "
+              + ", ".join(f"[{s}]({folders[s]}/report.md)" for s in sizes) + "."]
+    return "\n".join(lines) + "\n"
+
+
+def _plot(rows: list[dict], cfg: DataSizeConfig, path: Path) -> None:
+    import matplotlib  # noqa: PLC0415
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    fig, ax = plt.subplots(figsize=(5.6, 3.8))
+    for i, col in enumerate(COLUMNS):
+        mine = [r for r in rows if (r["method"], r["source"]) == col]
+        label = column_label((col[0], col[1], "power3" if col[0] == "bridger" else ""))
+        xs = [r["windows"] for r in mine if r["mean"] is not None]
+        ys = [r["mean"] for r in mine if r["mean"] is not None]
+        es = [r["std"] for r in mine if r["mean"] is not None]
+        ax.errorbar(xs, ys, yerr=es, marker="o", capsize=3, color=f"C{i}", label=label)
+        px = [r["windows"] for r in mine if r["paper_mean"] is not None]
+        py = [r["paper_mean"] for r in mine if r["paper_mean"] is not None]
+        ax.plot(px, py, ls="--", marker="x", color=f"C{i}", alpha=0.6)
+    ax.set_xscale("log", base=2)
+    ax.set_xticks([DATA_SIZES[s] for s in cfg.sizes], [f"{s}\n{DATA_SIZES[s]:,}" for s in cfg.sizes])
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_xlabel("training windows")
+    ax.set_ylabel(f"success at K = {cfg.steps}")
+    ax.set_title("door: ours (solid) and the paper's (dashed)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
