@@ -11,6 +11,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from pipeline.errors import UserError
+
+
+class SettingError(UserError):
+    """An option that names no part of a setting (exit 2 from the CLI)."""
+
 TASK = "adroit-door"
 SETTINGS = ("door-scripted", "door-human", "adroit-expert")
 EXPERT_TASKS = ("adroit-door", "adroit-hammer", "adroit-pen", "adroit-relocate")
@@ -152,3 +158,26 @@ def models_for(setting: str, task: str) -> tuple["Model", ...]:
 
 def is_heuristic(source: str | None) -> bool:
     return source is not None and source.partition("+")[0] == "heuristic"
+
+
+def select_models(setting: str, task: str, keys: tuple[str, ...] | None) -> tuple[Model, ...]:
+    """The setting's columns for `task`, only those named by `keys` (Model.key) when given."""
+    models = models_for(setting, task)
+    if keys is None:
+        return models
+    known = {m.key for m in MODELS[setting]}
+    bad = [k for k in keys if k not in known]
+    if bad or not keys:
+        raise SettingError(f"--models: {bad[0] if bad else 'none given'}; {setting} has {', '.join(sorted(known))}")
+    return tuple(m for m in models if m.key in keys)
+
+
+def data_windows(size: str | None) -> int | None:
+    """Training windows for --data-size: small | medium | large (DATA_SIZES) or a number; None: all."""
+    if size is None:
+        return None
+    if size in DATA_SIZES:
+        return DATA_SIZES[size]
+    if not size.isdigit() or int(size) < 1:
+        raise SettingError(f"--data-size {size!r}: expected {' | '.join(DATA_SIZES)} or a number of windows")
+    return int(size)

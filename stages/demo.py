@@ -32,8 +32,9 @@ from pipeline.analysis.tables import load as load_evaluations
 from pipeline.bridge.ddim import DDIMConfig
 from pipeline.bridge.policy import PolicyConfig
 from pipeline.manifest import make_manifest, manifest_is_current, write_json
-from pipeline.settings import (BARE_SOURCES, BUDGETS, COLLECT_SEED, DATA_SIZES, EXPERT_FILES, EXPERT_TASKS, HEURISTIC_TASKS,
-                               MODELS, SETTINGS, TASK, Budget, Model, is_heuristic, models_for, slug, source_ref)
+from pipeline.settings import (BARE_SOURCES, BUDGETS, COLLECT_SEED, EXPERT_FILES, EXPERT_TASKS, HEURISTIC_TASKS,
+                               SETTINGS, TASK, Budget, Model, data_windows, is_heuristic, select_models, slug,
+                               source_ref)
 from pipeline.store import datasets_dir, runs_dir
 from pipeline.store import threads as torch_threads
 from stages import evaluate as evaluate_stage
@@ -121,24 +122,11 @@ def budget_of(cfg: DemoConfig) -> Budget:
 
 def windows_of(cfg: DemoConfig) -> int | None:
     """The number of training windows --data-size asks for (None: all)."""
-    if cfg.data_size is None:
-        return None
-    if cfg.data_size in DATA_SIZES:
-        return DATA_SIZES[cfg.data_size]
-    if not cfg.data_size.isdigit() or int(cfg.data_size) < 1:
-        raise StageError(f"--data-size {cfg.data_size!r}: expected {' | '.join(DATA_SIZES)} or a number of windows")
-    return int(cfg.data_size)
+    return data_windows(cfg.data_size)
 
 
 def models_of(cfg: DemoConfig, task: str) -> tuple[Model, ...]:
-    models = models_for(cfg.setting, task)
-    if cfg.models is None:
-        return models
-    known = {m.key for m in MODELS[cfg.setting]}
-    bad = [k for k in cfg.models if k not in known]
-    if bad or not cfg.models:
-        raise StageError(f"--models: {bad[0] if bad else 'none given'}; {cfg.setting} has {', '.join(sorted(known))}")
-    return tuple(m for m in models if m.key in cfg.models)
+    return select_models(cfg.setting, task, cfg.models)
 
 
 def data_prefix_of(cfg: DemoConfig) -> str:

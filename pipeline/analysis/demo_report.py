@@ -12,6 +12,7 @@ import polars as pl
 
 from pipeline.analysis.tables import column_label, source_label
 from pipeline.manifest import write_json
+from pipeline.settings import data_windows
 
 def cell_stats(df: pl.DataFrame) -> list[dict]:
     """Per (method, source kind, interpolant, K): episodes, successes, the success rate, its
@@ -128,12 +129,6 @@ def write_report(folder: Path, cfg, b, df: pl.DataFrame, stats: list[dict], tabl
 
 
 
-def _windows(cfg) -> int | None:
-    from pipeline.settings import DATA_SIZES  # noqa: PLC0415
-    size = cfg.data_size
-    return DATA_SIZES.get(size) or (int(size) if size and size.isdigit() else None)
-
-
 def facts(cfg, b, metas: dict[str, tuple[dict, Path, dict]], params: dict,
            walls: dict, skipped: dict, wall: float, rerun_run: Path, rerun_k: int, rrd: Path) -> dict:
     n_params = sorted(set(params.values()))
@@ -158,7 +153,7 @@ def facts(cfg, b, metas: dict[str, tuple[dict, Path, dict]], params: dict,
                               f"{rate if rate is None else f'{rate:.2f}'}), {data_meta.get('num_steps')} steps, "
                               f"dataset {dataset}.")
     if cfg.data_size is not None:
-        data_lines.append(f"Data size {cfg.data_size}: the CVAE and every model trained on {_windows(cfg)} "
+        data_lines.append(f"Data size {cfg.data_size}: the CVAE and every model trained on {data_windows(cfg.data_size)} "
                           f"windows of the data, spread evenly over it (seeded).")
     load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
     lines = [
