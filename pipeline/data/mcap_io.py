@@ -180,3 +180,19 @@ def description_for(meta: dict) -> dict[str, str]:
     out = {k: str(meta[k]) for k in keep if k in meta}
     out["provenance"] = json.dumps(meta.get("provenance", {}), sort_keys=True)
     return out
+
+
+def read_episode_seeds(path: str | Path) -> list[int | None]:
+    """The reset seed of each episode (None where unknown), from the `/episode` channel
+    only (the seeds are not in steps.parquet). DataError naming the file when unreadable."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            msgs = [proto.EpisodeStart.FromString(message.data) for _s, _c, message
+                    in make_reader(f).iter_messages(topics=["/episode"], log_time_order=False)]
+    except FileNotFoundError:
+        raise DataError(f"{path}: missing") from None
+    except Exception as exc:  # the mcap reader raises many types on damaged input
+        raise DataError(f"{path}: not a readable MCAP file ({type(exc).__name__}: {exc})") from exc
+    msgs.sort(key=lambda m: m.episode_index)
+    return [int(m.seed) if m.has_seed else None for m in msgs]

@@ -1,0 +1,531 @@
+"""LeRobot dataset v3.0 folders: our step table written as one, and one read back.
+
+The layout follows LeRobot's `CODEBASE_VERSION = "v3.0"` as its source defines it
+(huggingface/lerobot, `src/lerobot/datasets/utils.py`: `INFO_PATH`, `STATS_PATH`,
+`DEFAULT_TASKS_PATH`, `DEFAULT_EPISODES_PATH`, `DEFAULT_DATA_PATH`, `DEFAULT_FEATURES`,
+`DEFAULT_CHUNK_SIZE`, `DEFAULT_DATA_FILE_SIZE_IN_MB`, `create_empty_dataset_info`,
+`update_chunk_file_indices`, `get_hf_features_from_features`; `dataset_metadata.py`:
+`save_episode`, `_save_episode_metadata`, `save_episode_tasks`; `lerobot_dataset.py`:
+`_save_episode_data`; `compute_stats.py`: `get_feature_stats`, `DEFAULT_QUANTILES`;
+`utils/constants.py`: `OBS_STATE`, `ACTION`, `REWARD`, `DONE`, `TRUNCATED`, `SUCCESS`) and
+as Rerun's LeRobot loader reads it (rerun-io/rerun,
+`crates/store/re_data_loader/src/lerobot/{mod,datasetv3,common}.rs`):
+
+```
+DIR/
+  meta/info.json                           codebase_version, fps, counts, path templates, features
+  meta/stats.json                          per feature: min, max, mean, std, count, q01 ... q99
+  meta/tasks.parquet                       task_index, and the task text (the pandas index)
+  meta/episodes/chunk-000/file-000.parquet one row an episode: episode_index, tasks, length,
+                                           data/chunk_index, data/file_index, dataset_from_index,
+                                           dataset_to_index, stats/<feature>/<stat>,
+                                           meta/episodes/chunk_index, meta/episodes/file_index
+  meta/bridger.json                        ours: what LeRobot has no field for (env id, task name,
+                                           reset seeds, provenance) and the export manifest
+  data/chunk-000/file-000.parquet          one row a frame, whole episodes per file, a new file
+                                           when data_files_size_in_mb would be passed, a new
+                                           chunk folder every chunks_size files
+```
+
+Features (a shape (1,) feature is a plain column, a shape (n,) one fixed_size_list[n], as
+`get_hf_features_from_features` makes them): `observation.state` float32 (obs_dim,),
+`action` float32 (action_dim,), `next.reward` float64 (ours is float64; LeRobot's recorders
+use float32), `next.done` bool (= terminated or truncated: the episode ended here),
+`next.terminated` bool and `next.truncated` bool (so both flags come back exactly),
+`next.success` bool (left out when the dataset has no success labels and no step marked
+successful), then LeRobot's own
+`timestamp` float32, `frame_index`, `episode_index`, `index`, `task_index` int64.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from pipeline.data.readers import SourceData
+from pipeline.data.steps import DataError, Episode, Steps, read_json
+
+CODEBASE_VERSION = "v3.0"
+DEFAULT_CHUNK_SIZE = 1000            # files per chunk folder
+DEFAULT_DATA_FILE_SIZE_IN_MB = 100   # data file size at which a new file starts
+DEFAULT_VIDEO_FILE_SIZE_IN_MB = 200
+INFO_PATH, STATS_PATH, TASKS_PATH = "meta/info.json", "meta/stats.json", "meta/tasks.parquet"
+EPISODES_DIR, DATA_DIR, SIDECAR_PATH = "meta/episodes", "data", "meta/bridger.json"
+CHUNK_FILE_PATTERN = "chunk-{chunk_index:03d}/file-{file_index:03d}"
+DATA_PATH = f"{DATA_DIR}/{CHUNK_FILE_PATTERN}.parquet"
+EPISODES_PATH = f"{EPISODES_DIR}/{CHUNK_FILE_PATTERN}.parquet"
+QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)   # compute_stats.DEFAULT_QUANTILES -> q01 ... q99
+
+OBS, ACTION = "observation.state", "action"
+REWARD, DONE, TERMINATED, TRUNCATED, SUCCESS = ("next.reward", "next.done", "next.terminated",
+                                                "next.truncated", "next.success")
+# LeRobot's DEFAULT_FEATURES, added after the dataset's own features.
+DEFAULT_FEATURES = {
+    "timestamp": {"dtype": "float32", "shape": [1], "names": None},
+    "frame_index": {"dtype": "int64", "shape": [1], "names": None},
+    "episode_index": {"dtype": "int64", "shape": [1], "names": None},
+    "index": {"dtype": "int64", "shape": [1], "names": None},
+    "task_index": {"dtype": "int64", "shape": [1], "names": None},
+}
+_ARROW = {"float32": pa.float32(), "float64": pa.float64(), "bool": pa.bool_(), "int64": pa.int64()}
+SIDECAR_FORMAT = "bridger-lerobot-export"
+
+
+# --- writing ----------------------------------------------------------------------------
+
+def features_for(obs_dim: int, action_dim: int, obs_names: list[str] | None = None,
+                 action_names: list[str] | None = None, success: bool = True) -> dict:
+    """info.json `features` for a dataset of these dims."""
+    scalar = lambda dtype: {"dtype": dtype, "shape": [1], "names": None}  # noqa: E731
+    out = {OBS: {"dtype": "float32", "shape": [obs_dim], "names": obs_names},
+           ACTION: {"dtype": "float32", "shape": [action_dim], "names": action_names},
+           REWARD: scalar("float64"), DONE: scalar("bool"), TERMINATED: scalar("bool"),
+           TRUNCATED: scalar("bool")}
+    if success:
+        out[SUCCESS] = scalar("bool")
+    return {**out, **DEFAULT_FEATURES}
+
+
+def _hf_feature(ft: dict) -> dict:
+    """The `datasets` feature JSON of a LeRobot feature (get_hf_features_from_features)."""
+    value = {"dtype": ft["dtype"], "_type": "Value"}
+    if list(ft["shape"]) == [1]:
+        return value
+    return {"feature": value, "length": int(ft["shape"][0]), "_type": "Sequence"}
+
+
+def _frame_columns(steps: Steps, features: dict) -> dict[str, np.ndarray]:
+    n = len(steps)
+    cols = {OBS: steps.observation, ACTION: steps.action, REWARD: steps.reward,
+            DONE: steps.terminated | steps.truncated, TERMINATED: steps.terminated,
+            TRUNCATED: steps.truncated, SUCCESS: steps.success,
+            "timestamp": steps.timestamp.astype(np.float32),
+            "frame_index": steps.frame_index.astype(np.int64),
+            "episode_index": steps.episode_index.astype(np.int64),
+            "index": np.arange(n, dtype=np.int64), "task_index": np.zeros(n, np.int64)}
+    return {k: cols[k] for k in features}
+
+
+def _arrow_column(x: np.ndarray, ft: dict) -> pa.Array:
+    typ = _ARROW[ft["dtype"]]
+    if list(ft["shape"]) == [1]:
+        return pa.array(np.asarray(x).reshape(-1), type=typ)
+    x = np.ascontiguousarray(x, dtype=typ.to_pandas_dtype())
+    return pa.FixedSizeListArray.from_arrays(pa.array(x.reshape(-1), type=typ), x.shape[1])
+
+
+def _frame_table(steps: Steps, features: dict) -> pa.Table:
+    cols = _frame_columns(steps, features)
+    hf = {"info": {"features": {k: _hf_feature(ft) for k, ft in features.items()}}}
+    schema = pa.schema([pa.field(k, _arrow_column(cols[k][:0], ft).type)
+                        for k, ft in features.items()],
+                       metadata={"huggingface": json.dumps(hf)})
+    return pa.table({k: _arrow_column(cols[k], ft) for k, ft in features.items()}, schema=schema)
+
+
+def _as_2d(x: np.ndarray) -> np.ndarray:
+    x = np.asarray(x, dtype=np.float64)
+    return x.reshape(len(x), -1)
+
+
+def feature_stats(x: np.ndarray) -> dict[str, list]:
+    """min, max, mean, std, count, q01 ... q99 of x (T, D) or (T,), per dimension, as
+    compute_stats.get_feature_stats names them. Computed in float64 over every frame, with
+    exact quantiles (LeRobot's are histogram estimates); count is the number of frames."""
+    v = _as_2d(x)
+    out = {"min": v.min(0).tolist(), "max": v.max(0).tolist(), "mean": v.mean(0).tolist(),
+           "std": v.std(0).tolist(), "count": [int(len(v))]}
+    for q, value in zip(QUANTILES, np.quantile(v, QUANTILES, axis=0)):
+        out[f"q{int(round(q * 100)):02d}"] = value.tolist()
+    return out
+
+
+def _update_chunk_file(chunk: int, file: int, chunks_size: int) -> tuple[int, int]:
+    """The next (chunk, file) index (utils.update_chunk_file_indices)."""
+    return (chunk + 1, 0) if file == chunks_size - 1 else (chunk, file + 1)
+
+
+def _assign_files(sizes: list[int], limit_mb: float, chunks_size: int) -> list[tuple[int, int]]:
+    """(chunk, file) of each item, in order, whole items per file: a new file starts when
+    adding an item would reach `limit_mb` (LeRobot's rule, `latest + episode >= limit`; the
+    sizes here are in-memory Arrow bytes, a bound on the snappy-compressed file)."""
+    limit = limit_mb * 1024 ** 2
+    where, chunk, file, used = [], 0, 0, 0
+    for size in sizes:
+        if used and used + size >= limit:
+            chunk, file = _update_chunk_file(chunk, file, chunks_size)
+            used = 0
+        where.append((chunk, file))
+        used += size
+    return where
+
+
+def _write_parquet(path: Path, tables: list[pa.Table]) -> None:
+    """One row group per table (LeRobot writes an episode at a time), snappy, dictionary."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with pq.ParquetWriter(path, tables[0].schema, compression="snappy", use_dictionary=True) as w:
+        for t in tables:
+            w.write_table(t)
+
+
+def _tasks_table(tasks: list[str]) -> pa.Table:
+    """meta/tasks.parquet as `pandas.DataFrame({"task_index": ...}, index=tasks).to_parquet()`
+    writes it: the task text is the (unnamed) index, stored as column `__index_level_0__`,
+    which is where Rerun's loader reads it (LeRobotDatasetV3Tasks)."""
+    pandas_meta = {
+        "index_columns": ["__index_level_0__"],
+        "column_indexes": [{"name": None, "field_name": None, "pandas_type": "unicode",
+                            "numpy_type": "object", "metadata": {"encoding": "UTF-8"}}],
+        "columns": [{"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
+                     "numpy_type": "int64", "metadata": None},
+                    {"name": None, "field_name": "__index_level_0__", "pandas_type": "unicode",
+                     "numpy_type": "object", "metadata": None}],
+        "creator": {"library": "pyarrow", "version": pa.__version__},
+        "pandas_version": "2.2.3",
+    }
+    schema = pa.schema([("task_index", pa.int64()), ("__index_level_0__", pa.string())],
+                       metadata={"pandas": json.dumps(pandas_meta)})
+    return pa.table({"task_index": pa.array(range(len(tasks)), pa.int64()),
+                     "__index_level_0__": pa.array(tasks, pa.string())}, schema=schema)
+
+
+@dataclass
+class LeRobotExport:
+    """What `write_lerobot` needs besides the steps."""
+
+    fps: float
+    task: str                          # the task text of every episode
+    obs_names: list[str] | None = None
+    action_names: list[str] | None = None
+    success_labels: bool = True
+    robot_type: str | None = None
+    sidecar: dict = field(default_factory=dict)   # meta/bridger.json
+    chunks_size: int = DEFAULT_CHUNK_SIZE
+    data_files_size_in_mb: float = DEFAULT_DATA_FILE_SIZE_IN_MB
+
+
+def lerobot_fps(fps: float, where: str) -> int:
+    """LeRobot's fps is an integer (info.json `fps`, Rerun reads it as usize)."""
+    if not (math.isfinite(fps) and fps > 0 and float(fps).is_integer()):
+        raise DataError(f"{where}: fps {fps} is not a whole number; LeRobot's info.json stores "
+                        "an integer fps")
+    return int(fps)
+
+
+def write_lerobot(folder: str | Path, steps: Steps, spec: LeRobotExport) -> dict:
+    """Write `steps` as a LeRobot v3.0 dataset into `folder` (which must exist and be
+    empty); returns info.json."""
+    folder = Path(folder)
+    fps = lerobot_fps(spec.fps, str(folder))
+    for names, dim, what in ((spec.obs_names, steps.obs_dim, "obs_names"),
+                             (spec.action_names, steps.action_dim, "action_names")):
+        if names is not None and len(names) != dim:
+            raise DataError(f"{folder}: {what} has {len(names)} names for {dim} dims")
+    features = features_for(steps.obs_dim, steps.action_dim, spec.obs_names, spec.action_names,
+                            success=spec.success_labels or bool(steps.success.any()))
+    table = _frame_table(steps, features)
+    cols = _frame_columns(steps, features)
+    bounds = steps.episode_bounds()
+    lengths = (bounds[:, 1] - bounds[:, 0]).tolist()
+    per_row = table.nbytes / max(len(table), 1)
+    files = _assign_files([int(per_row * n) for n in lengths], spec.data_files_size_in_mb,
+                          spec.chunks_size)
+    by_file: dict[tuple[int, int], list[pa.Table]] = {}
+    for (start, end), where in zip(bounds.tolist(), files):
+        by_file.setdefault(where, []).append(table.slice(start, end - start))
+    for (chunk, file), tables in by_file.items():
+        _write_parquet(folder / DATA_PATH.format(chunk_index=chunk, file_index=file), tables)
+
+    rows = []
+    for e, ((start, end), (chunk, file)) in enumerate(zip(bounds.tolist(), files)):
+        row = {"episode_index": e, "tasks": [spec.task], "length": end - start,
+               "data/chunk_index": chunk, "data/file_index": file,
+               "dataset_from_index": start, "dataset_to_index": end}
+        for key, x in cols.items():
+            for stat, value in feature_stats(x[start:end]).items():
+                row[f"stats/{key}/{stat}"] = value
+        rows.append(row)
+    _write_episodes(folder, rows, spec)
+    _write_parquet(folder / TASKS_PATH, [_tasks_table([spec.task])])
+    stats = {key: feature_stats(x) for key, x in cols.items()}
+    info = {
+        "codebase_version": CODEBASE_VERSION, "robot_type": spec.robot_type,
+        "total_episodes": steps.num_episodes, "total_frames": len(steps), "total_tasks": 1,
+        "chunks_size": spec.chunks_size, "data_files_size_in_mb": spec.data_files_size_in_mb,
+        "video_files_size_in_mb": DEFAULT_VIDEO_FILE_SIZE_IN_MB, "fps": fps,
+        "splits": {"train": f"0:{steps.num_episodes}"}, "data_path": DATA_PATH,
+        "video_path": None, "features": features,
+    }
+    _write_json(folder / STATS_PATH, stats)
+    _write_json(folder / SIDECAR_PATH, {"format": SIDECAR_FORMAT, "version": 1, **spec.sidecar})
+    _write_json(folder / INFO_PATH, info)
+    return info
+
+
+def _write_episodes(folder: Path, rows: list[dict], spec: LeRobotExport) -> None:
+    """meta/episodes/chunk-*/file-*.parquet, split by size as the data files are."""
+    sizes = [len(json.dumps(r)) for r in rows]
+    files = _assign_files(sizes, spec.data_files_size_in_mb, spec.chunks_size)
+    for row, (chunk, file) in zip(rows, files):
+        row["meta/episodes/chunk_index"], row["meta/episodes/file_index"] = chunk, file
+    groups: dict[tuple[int, int], list[dict]] = {}
+    for row, where in zip(rows, files):
+        groups.setdefault(where, []).append(row)
+    schema = _episodes_schema(rows[0])
+    for (chunk, file), group in groups.items():
+        t = pa.Table.from_pylist(group, schema=schema)
+        _write_parquet(folder / EPISODES_PATH.format(chunk_index=chunk, file_index=file), [t])
+
+
+def _episodes_schema(row: dict) -> pa.Schema:
+    fields = []
+    for key, value in row.items():
+        if key == "tasks":
+            fields.append(pa.field(key, pa.list_(pa.string())))
+        elif key.endswith("/count"):
+            fields.append(pa.field(key, pa.list_(pa.int64())))
+        elif key.startswith("stats/"):
+            fields.append(pa.field(key, pa.list_(pa.float64())))
+        else:
+            fields.append(pa.field(key, pa.int64()))
+    return pa.schema(fields)
+
+
+def _write_json(path: Path, obj) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(obj, indent=4, ensure_ascii=False) + "\n")
+
+
+# --- reading ----------------------------------------------------------------------------
+
+def _names(ft: dict, dim: int) -> list[str] | None:
+    """A feature's per-dimension names: a flat list, a nested list or a one-entry dict (the
+    forms Rerun's `Names` accepts); None when absent or not one name a dimension."""
+    names = ft.get("names")
+    if isinstance(names, dict) and len(names) == 1:
+        names = next(iter(names.values()))
+    if isinstance(names, list) and names and all(isinstance(n, list) for n in names):
+        names = [x for n in names for x in n]
+    if isinstance(names, list) and len(names) == dim and all(isinstance(n, str) for n in names):
+        return list(names)
+    return None
+
+
+def _read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
+    try:
+        schema = pq.read_schema(path)
+        if columns is not None:
+            missing = [c for c in columns if c not in schema.names]
+            if missing:
+                raise DataError(f"{path}: missing columns {missing}")
+        return pq.read_table(path, columns=columns)
+    except FileNotFoundError:
+        raise DataError(f"{path}: missing") from None
+    except DataError:
+        raise
+    except Exception as exc:  # ArrowInvalid, OSError ... on damaged files
+        raise DataError(f"{path}: not a readable Parquet file ({exc})") from exc
+
+
+def _vectors(col: pa.ChunkedArray, dim: int, name: str, where: Path) -> np.ndarray:
+    """A (n,) list column of `dim` numbers a row -> (n, dim) numpy, keeping its float type."""
+    arr = col.combine_chunks()
+    n = len(arr)
+    if pa.types.is_fixed_size_list(arr.type) or pa.types.is_list(arr.type) or \
+            pa.types.is_large_list(arr.type):
+        if arr.null_count or arr.flatten().null_count:
+            raise DataError(f"{where}: column {name} holds nulls")
+        lengths = np.asarray(pc.list_value_length(arr).to_numpy(zero_copy_only=False))
+        if n and (lengths != dim).any():
+            raise DataError(f"{where}: column {name} has rows of {sorted(set(lengths.tolist()))} "
+                            f"values; info.json says shape [{dim}]")
+        values = arr.flatten()
+    elif dim == 1:
+        if arr.null_count:
+            raise DataError(f"{where}: column {name} holds nulls")
+        values = arr
+    else:
+        raise DataError(f"{where}: column {name} is {arr.type}, not a list of {dim} numbers")
+    if not (pa.types.is_floating(values.type) or pa.types.is_integer(values.type)
+            or pa.types.is_boolean(values.type)):
+        raise DataError(f"{where}: column {name} holds {values.type}, not numbers")
+    return values.to_numpy(zero_copy_only=False).reshape(n, dim)
+
+
+def _scalars(table: pa.Table, name: str, where: Path) -> np.ndarray | None:
+    if name not in table.column_names:
+        return None
+    return _vectors(table.column(name), 1, name, where)[:, 0]
+
+
+def _check_info(info, path: Path) -> tuple[dict, float]:
+    if not isinstance(info, dict):
+        raise DataError(f"{path}: a JSON {type(info).__name__}, not the object info.json is")
+    version = info.get("codebase_version")
+    if version != CODEBASE_VERSION:
+        raise DataError(f"{path}: codebase_version {version!r}; bridger reads LeRobot "
+                        f"{CODEBASE_VERSION} datasets (convert older ones with LeRobot's "
+                        "convert_dataset_v21_to_v30 first)")
+    features = info.get("features")
+    if not isinstance(features, dict):
+        raise DataError(f"{path}: no features object")
+    for key in (OBS, ACTION, "episode_index", "frame_index"):
+        if not isinstance(features.get(key), dict):
+            raise DataError(f"{path}: features lack {key!r} (bridger needs {OBS}, {ACTION}, "
+                            f"episode_index and frame_index; has {sorted(features)})")
+    for key in (OBS, ACTION):
+        ft = features[key]
+        shape = ft.get("shape")
+        if ft.get("dtype") not in ("float32", "float64") or not isinstance(shape, list) or \
+                len(shape) != 1 or not isinstance(shape[0], int) or shape[0] < 1:
+            raise DataError(f"{path}: feature {key} is {ft.get('dtype')} of shape {shape}; "
+                            "bridger needs a float32 or float64 vector, shape [n]")
+    fps = info.get("fps")
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not math.isfinite(fps) \
+            or fps <= 0:
+        raise DataError(f"{path}: fps {fps!r} is not a positive number")
+    if not isinstance(info.get("data_path"), str):
+        raise DataError(f"{path}: no data_path template")
+    return features, float(fps)
+
+
+def _read_episodes_meta(folder: Path) -> tuple[list[dict], list[Path]]:
+    files = sorted((folder / EPISODES_DIR).glob("*/*.parquet"))
+    if not files:
+        raise DataError(f"{folder / EPISODES_DIR}: no episode metadata (chunk-*/file-*.parquet); "
+                        "not a LeRobot v3.0 dataset")
+    rows = []
+    for path in files:
+        need = ["episode_index", "length", "data/chunk_index", "data/file_index"]
+        t = _read_parquet(path, None)
+        missing = [c for c in need if c not in t.column_names]
+        if missing:
+            raise DataError(f"{path}: missing columns {missing}")
+        keep = need + [c for c in ("dataset_from_index", "dataset_to_index", "tasks")
+                       if c in t.column_names]
+        t = t.select(keep)
+        for c in need:
+            if not pa.types.is_integer(t.schema.field(c).type) or t.column(c).null_count:
+                raise DataError(f"{path}: column {c} is {t.schema.field(c).type} with "
+                                f"{t.column(c).null_count} nulls; LeRobot writes int64")
+        rows += t.to_pylist()
+    rows.sort(key=lambda r: r["episode_index"])
+    if [r["episode_index"] for r in rows] != list(range(len(rows))):
+        raise DataError(f"{folder / EPISODES_DIR}: episode_index does not run 0, 1, 2, ...")
+    return rows, files
+
+
+def _sidecar(folder: Path) -> dict:
+    path = folder / SIDECAR_PATH
+    if not path.is_file():
+        return {}
+    side = read_json(path, "")
+    if not isinstance(side, dict) or side.get("format") != SIDECAR_FORMAT:
+        raise DataError(f"{path}: not a bridger export record (format {SIDECAR_FORMAT!r})")
+    return side
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(1 << 20):
+            h.update(block)
+    return h.hexdigest()
+
+
+def read_lerobot(folder: str | Path) -> SourceData:
+    """The episodes of a LeRobot v3.0 dataset folder: `observation.state` and `action`, with
+    `next.reward` (else 0), `next.terminated` (else `next.done` and not `next.truncated`),
+    `next.truncated` and `next.success` where present; image and video features are not read.
+    `info` carries fps, names, whether success is labelled, the task texts, the files read
+    and their sha256, and our meta/bridger.json where the folder is one of our exports.
+    DataError names the file and the problem."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise DataError(f"{folder}: no such folder (lerobot: takes a LeRobot dataset folder)")
+    info_path = folder / INFO_PATH
+    info = read_json(info_path, "a LeRobot dataset folder holds meta/info.json")
+    features, fps = _check_info(info, info_path)
+    obs_dim, act_dim = features[OBS]["shape"][0], features[ACTION]["shape"][0]
+    meta_rows, meta_files = _read_episodes_meta(folder)
+    side = _sidecar(folder)
+    seeds = side.get("seeds") if isinstance(side.get("seeds"), list) else None
+    if seeds is not None and len(seeds) != len(meta_rows):
+        raise DataError(f"{folder / SIDECAR_PATH}: {len(seeds)} seeds for {len(meta_rows)} episodes")
+    for key, have in (("total_episodes", len(meta_rows)),
+                      ("total_frames", sum(r["length"] for r in meta_rows))):
+        if key in info and info[key] != have:
+            raise DataError(f"{info_path}: {key} is {info[key]}, the episode metadata has {have}")
+    wanted = [c for c in (OBS, ACTION, REWARD, DONE, TERMINATED, TRUNCATED, SUCCESS, "timestamp",
+                          "frame_index", "episode_index", "index") if c in features]
+    tables: dict[Path, pa.Table] = {}
+    episodes = []
+    for r in meta_rows:
+        e = r["episode_index"]
+        path = folder / info["data_path"].format(chunk_index=r["data/chunk_index"],
+                                                 file_index=r["data/file_index"])
+        if path not in tables:
+            tables[path] = _read_parquet(path, wanted)
+            tables[path] = tables[path].filter(pc.is_valid(tables[path]["episode_index"]))
+        t = tables[path]
+        ep_col = t.column("episode_index").to_numpy()
+        rows = np.flatnonzero(ep_col == e)
+        where = f"{path}: episode {e}"
+        if len(rows) != r["length"] or (len(rows) and rows[-1] - rows[0] + 1 != len(rows)):
+            raise DataError(f"{where}: {len(rows)} rows (contiguous: "
+                            f"{bool(len(rows) and rows[-1] - rows[0] + 1 == len(rows))}); "
+                            f"the episode metadata says length {r['length']}")
+        t = t.slice(int(rows[0]), len(rows))
+        frame = _scalars(t, "frame_index", path)
+        if not np.array_equal(frame, np.arange(len(rows))):
+            raise DataError(f"{where}: frame_index does not count 0, 1, 2, ... in file order")
+        ts = _scalars(t, "timestamp", path)
+        if ts is not None:
+            expect = frame / fps
+            tol = 1e-4 + np.abs(expect) * 2.0 ** -22      # LeRobot's tolerance_s, float32 rounding
+            bad = ~(np.abs(ts.astype(np.float64) - expect) <= tol)
+            if bad.any():
+                k = int(np.argmax(bad))
+                raise DataError(f"{where}: timestamp {float(ts[k])} at frame {k} is not "
+                                f"frame_index / fps = {expect[k]} (fps {fps:g})")
+        if "dataset_from_index" in r and "index" in t.column_names:
+            index = _scalars(t, "index", path)
+            if not np.array_equal(index, r["dataset_from_index"] + np.arange(len(rows))):
+                raise DataError(f"{where}: index does not run from dataset_from_index "
+                                f"{r['dataset_from_index']}")
+        done, term, trunc = (_scalars(t, k, path) for k in (DONE, TERMINATED, TRUNCATED))
+        if term is None and done is not None:
+            term = done.astype(bool) if trunc is None else done.astype(bool) & ~trunc.astype(bool)
+        episodes.append(Episode.build(
+            _vectors(t.column(OBS), obs_dim, OBS, path), _vectors(t.column(ACTION), act_dim, ACTION, path),
+            _scalars(t, REWARD, path), term, trunc, _scalars(t, SUCCESS, path),
+            seed=seeds[e] if seeds is not None else None, where=where))
+    if not episodes:
+        raise DataError(f"{folder / EPISODES_DIR}: holds no episodes")
+    read = [info_path, *meta_files, *sorted(tables)]
+    if (folder / TASKS_PATH).is_file():
+        read.append(folder / TASKS_PATH)
+    hashes = {str(p.relative_to(folder)): _sha256(p) for p in read}
+    digest = hashlib.sha256("".join(f"{k} {v}\n" for k, v in sorted(hashes.items())).encode())
+    tasks = sorted({t for r in meta_rows for t in (r.get("tasks") or [])})
+    return SourceData(episodes, side.get("env_id"), info={
+        "format": f"lerobot-{CODEBASE_VERSION}", "fps": fps,
+        "obs_names": _names(features[OBS], obs_dim), "action_names": _names(features[ACTION], act_dim),
+        "success_labels": side["success_labels"] if isinstance(side.get("success_labels"), bool)
+        else SUCCESS in features, "task": side.get("task"), "tasks": tasks,
+        "robot_type": info.get("robot_type"), "origin": side.get("provenance"),
+        "license": (side.get("provenance") or {}).get("license"),
+        "skipped_features": sorted(k for k, ft in features.items()
+                                   if k not in wanted and k != "task_index"),
+        "files": hashes, "sha256": digest.hexdigest(), "folder": str(folder.resolve())})
+
+
+__all__ = ["CODEBASE_VERSION", "LeRobotExport", "feature_stats", "features_for", "read_lerobot",
+           "write_lerobot"]
