@@ -42,7 +42,7 @@ def progress_bars():
 
 @app.command()
 def ingest(
-    source: str = typer.Argument(..., help="dapg:PATH | minari:ID_OR_PATH | d4rl:PATH | rollout:TASK"),
+    source: str = typer.Argument(..., help="dapg:PATH | minari:ID_OR_PATH | d4rl:PATH | lerobot:DIR | rollout:TASK"),
     name: str = typer.Option(..., "--name", help="dataset name: folder under $BRIDGER_DATASETS"),
     policy: Optional[str] = typer.Option(None, help="for rollout: the policy, dapg:PATH"),
     episodes: int = typer.Option(25, help="for rollout: episodes to collect"),

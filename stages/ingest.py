@@ -1,8 +1,9 @@
 """Stage `ingest`: demonstrations from a source -> $BRIDGER_DATASETS/NAME/.
 
-SOURCE is `dapg:PATH`, `minari:ID_OR_PATH`, `d4rl:PATH` or `rollout:TASK` (with a policy
-`dapg:PATH`). The dataset is built in a temporary folder and renamed into place; any bad
-input raises StageError naming the file and the problem, and leaves nothing behind.
+SOURCE is `dapg:PATH`, `minari:ID_OR_PATH`, `d4rl:PATH`, `lerobot:DIR` (a LeRobot v3.0
+dataset folder) or `rollout:TASK` (with a policy `dapg:PATH`). The dataset is built in a
+temporary folder and renamed into place; any bad input raises StageError naming the file
+and the problem, and leaves nothing behind.
 """
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ import numpy as np
 
 from pipeline.data import readers
 from pipeline.data.collect import collect
+from pipeline.data.lerobot import read_lerobot
 from pipeline.data.dataset import build_meta, write_dataset
 from pipeline.data.steps import DataError, Steps
 from pipeline.envs.registry import TASKS, Task, get_task, task_for_env_id
@@ -24,11 +26,12 @@ from stages.common import StageError, atomic_dir
 from pipeline.store import check_name, datasets_dir, output_lock
 from pipeline.manifest import make_manifest, sha256_file, write_json
 
-INGEST_KINDS = ("dapg", "minari", "d4rl", "rollout")
+INGEST_KINDS = ("dapg", "minari", "d4rl", "lerobot", "rollout")
 LICENSES = {
     "dapg": "hand_dapg demonstrations, Apache-2.0 (github.com/aravindr93/hand_dapg)",
     "minari": "see the Minari dataset card (D4RL datasets: CC BY 4.0)",
     "d4rl": "D4RL datasets: CC BY 4.0 (github.com/Farama-Foundation/D4RL)",
+    "lerobot": "see the LeRobot dataset's card (its README.md on the Hugging Face Hub)",
     "rollout": "generated here by rolling out the policy; the policy's license applies "
                "(hand_dapg policies: Apache-2.0)",
 }
@@ -102,6 +105,21 @@ def _read_source(kind: str, where: str, cfg: IngestConfig, progress) -> tuple[re
     if kind == "d4rl":
         prov = _file_provenance(kind, where)
         return readers.read_d4rl(where), prov
+    if kind == "lerobot":
+        p = Path(where)
+        if p.is_file():
+            raise StageError(f"{p}: is a file; lerobot: takes a LeRobot dataset folder")
+        data = read_lerobot(p)
+        prov = {"source": kind, "folder": data.info["folder"],
+                "codebase_version": data.info["format"].split("-", 1)[1],
+                "sha256": data.info["sha256"], "files": data.info["files"]}
+        if data.info.get("robot_type"):
+            prov["robot_type"] = data.info["robot_type"]
+        if data.info.get("skipped_features"):   # images and videos: not part of our layout
+            prov["skipped_features"] = data.info["skipped_features"]
+        if data.info.get("origin"):             # a bridger export: the original's provenance
+            prov["exported_from"] = data.info["origin"]
+        return data, prov
     if kind == "minari":
         data = readers.read_minari(where, obs_key=cfg.obs_key)
         prov = {"source": kind, "dataset_id": data.info.get("dataset_id"),
@@ -136,21 +154,29 @@ def _build(cfg: IngestConfig, progress) -> tuple[Steps, dict]:
     kind, where = parse_source(cfg.source)
     data, prov = _read_source(kind, where, cfg, progress)
     task = _task(cfg.task) or _task(where if kind == "rollout" else None) or \
-        _guess_task(kind, where, data.env_id)
-    fps = cfg.fps if cfg.fps is not None else (task.fps if task else 100.0)
+        TASKS.get(data.info.get("task") or "") or _guess_task(kind, where, data.env_id)
+    # the source's own fps (a LeRobot dataset's) before the task's default
+    fps = cfg.fps if cfg.fps is not None else \
+        (data.info.get("fps") or (task.fps if task else 100.0))
     steps = Steps.from_episodes(data.episodes, fps, where=where)
     if task:
         _check_dims(steps, task, where)
-    prov["license"] = cfg.license or LICENSES[kind]
-    success_labels = kind == "rollout" or bool(steps.success.any())
+    prov["license"] = cfg.license or data.info.get("license") or LICENSES[kind]
+    success_labels = data.info["success_labels"] if "success_labels" in data.info else \
+        (kind == "rollout" or bool(steps.success.any()))
     meta = build_meta(steps, cfg.name, fps, prov, env_id=data.env_id or (task and task.env_id),
-                      task=task.name if task else None, success_labels=success_labels)
+                      task=task.name if task else data.info.get("task"),
+                      success_labels=success_labels,
+                      obs_names=data.info.get("obs_names"),
+                      action_names=data.info.get("action_names"))
     return steps, meta
 
 
 def _manifest_inputs(prov: dict) -> dict[str, str]:
     if "path" in prov:
         return {"source": prov["path"]}
+    if prov.get("source") == "lerobot":
+        return {rel: Path(prov["folder"]) / rel for rel in prov["files"]}
     if str(prov.get("policy", "")).startswith("dapg:"):
         return {"policy": prov["policy"].split(":", 1)[1]}
     return {}
