@@ -89,7 +89,7 @@ def _root(version: bool = typer.Option(False, "--version", callback=_version, is
     """BRIDGeR: refine a source policy into the expert's with stochastic interpolants."""
 
 
-COMMAND_MODULES = ["cli.toy", "cli.data", "cli.sources", "cli.train", "cli.evaluate", "cli.demo", "cli.grasp_study", "cli.grasp"]
+COMMAND_MODULES = ["cli.toy", "cli.data", "cli.export", "cli.sources", "cli.train", "cli.evaluate", "cli.demo", "cli.grasp_study", "cli.grasp"]
 
 
 def load_commands() -> typer.Typer:

@@ -33,7 +33,8 @@ def _probe(args: list[str]) -> tuple[dict, str]:
 
 
 @pytest.mark.parametrize("args", [["--help"], ["train", "--help"], ["ingest", "--help"], ["evaluate", "--help"],
-                                  ["demo", "--help"], ["datasets", "--help"], ["grasp-study", "--help"]])
+                                  ["demo", "--help"], ["datasets", "--help"], ["grasp-study", "--help"],
+                                  ["export", "--help"], ["export", "lerobot", "--help"]])
 def test_help_imports_nothing_heavy(args):
     result, out = _probe(args)
     assert result == {"code": 0, "heavy": []}, out

@@ -1,0 +1,101 @@
+"""Stage `export`: a dataset -> another format's folder. `lerobot`: a LeRobot v3.0 dataset
+(pipeline/data/lerobot.py), which `bridger ingest lerobot:DIR` reads back exactly.
+
+The folder is built under a temporary name beside DIR and renamed into place when complete;
+an existing DIR is refused without --overwrite, and --overwrite replaces only an earlier
+LeRobot folder (one with meta/info.json) or an empty folder, never anything else.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from pipeline.data.dataset import MCAP_FILE, META_FILE, TABLE_FILE, load_checked_steps, load_meta
+from pipeline.data.lerobot import (DEFAULT_DATA_FILE_SIZE_IN_MB, INFO_PATH, SIDECAR_PATH,
+                                   LeRobotExport, write_lerobot)
+from pipeline.data.mcap_io import read_episode_seeds
+from pipeline.data.steps import DataError
+from pipeline.manifest import make_manifest, sha256_file
+from pipeline.store import find_dataset, output_lock
+from stages.common import StageError, atomic_dir
+
+FORMATS = ("lerobot",)
+
+
+@dataclass
+class ExportConfig:
+    """What `bridger export FORMAT NAME --out DIR` was asked."""
+
+    dataset: str
+    out: str
+    format: str = "lerobot"
+    overwrite: bool = False
+    robot_type: str | None = None
+    task_text: str | None = None          # LeRobot's task; default: the task name, env id or name
+    data_files_size_in_mb: float = DEFAULT_DATA_FILE_SIZE_IN_MB
+
+
+def _check_out(out: Path, overwrite: bool) -> None:
+    if not out.exists():
+        return
+    if not overwrite:
+        raise StageError(f"{out}: already exists (pass --overwrite to replace it)")
+    if not out.is_dir():
+        raise StageError(f"{out}: is a file; --overwrite replaces only a LeRobot dataset folder")
+    if any(out.iterdir()) and not (out / INFO_PATH).is_file():
+        raise StageError(f"{out}: is a folder that is not a LeRobot dataset (no {INFO_PATH}); "
+                         "--overwrite replaces only a LeRobot dataset folder or an empty one")
+
+
+def run(cfg: ExportConfig) -> Path:
+    """Export dataset `cfg.dataset` to `cfg.out`; return the folder written."""
+    if cfg.format not in FORMATS:
+        raise StageError(f"export format {cfg.format!r}: expected one of {', '.join(FORMATS)}")
+    if not (cfg.data_files_size_in_mb > 0):
+        raise StageError(f"--data-file-size-mb {cfg.data_files_size_in_mb}: must be > 0")
+    t0 = time.perf_counter()
+    try:
+        folder = find_dataset(cfg.dataset)
+        meta = load_meta(folder)
+        steps = load_checked_steps(folder, meta)
+        steps.seeds = read_episode_seeds(folder / MCAP_FILE)
+    except DataError as exc:
+        raise StageError(str(exc)) from exc
+    out = Path(cfg.out).expanduser()
+    _check_out(out, cfg.overwrite)
+    task_text = cfg.task_text or meta.get("task") or meta.get("env_id") or meta["name"]
+    inputs = {TABLE_FILE: folder / TABLE_FILE, META_FILE: folder / META_FILE,
+              MCAP_FILE: folder / MCAP_FILE}
+    with output_lock(out):
+        _check_out(out, cfg.overwrite)
+        try:
+            with atomic_dir(out, overwrite=cfg.overwrite) as tmp:
+                spec = LeRobotExport(
+                    fps=meta["fps"], task=task_text, obs_names=meta.get("obs_names"),
+                    action_names=meta.get("action_names"),
+                    success_labels=bool(meta.get("success_labels", True)),
+                    robot_type=cfg.robot_type, data_files_size_in_mb=cfg.data_files_size_in_mb,
+                    sidecar={"name": meta["name"], "env_id": meta.get("env_id"),
+                             "task": meta.get("task"), "seeds": steps.seeds,
+                             "success_labels": bool(meta.get("success_labels", True)),
+                             "provenance": meta.get("provenance"),
+                             "source_sha256": {k: sha256_file(p) for k, p in inputs.items()}})
+                write_lerobot(tmp, steps, spec)
+                _add_manifest(tmp, cfg, inputs, meta, t0)
+        except DataError as exc:
+            raise StageError(str(exc)) from exc
+    return out
+
+
+def _add_manifest(tmp: Path, cfg: ExportConfig, inputs: dict, meta: dict, t0: float) -> None:
+    """The export's manifest goes into meta/bridger.json (a LeRobot folder has no
+    manifest.json of its own, and nothing else in it is ours)."""
+    path = tmp / SIDECAR_PATH
+    side = json.loads(path.read_text())
+    side["manifest"] = make_manifest("export", asdict(cfg), inputs=inputs,
+                                     wall_s=time.perf_counter() - t0,
+                                     figures={"num_episodes": meta["num_episodes"],
+                                              "num_steps": meta["num_steps"]})
+    path.write_text(json.dumps(side, indent=4, default=str) + "\n")
