@@ -1,0 +1,371 @@
+"""LeRobot v3.0: `bridger export lerobot NAME --out DIR` and `bridger ingest lerobot:DIR`.
+
+The round trip is exact (steps.parquet equal, the meaningful meta.json fields equal, the
+reset seeds in episodes.mcap equal), the folder has LeRobot's v3.0 layout, Rerun's own
+LeRobot loader reads it, and bad input stops with exit 2 naming the file, leaving nothing.
+"""
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from pipeline.data.dataset import build_meta, load_meta, load_steps, write_dataset
+from pipeline.data.lerobot import LeRobotExport, read_lerobot, write_lerobot
+from pipeline.data.mcap_io import read_episode_seeds
+from pipeline.data.steps import Episode, Steps
+from tests.cli import invoke
+
+OBS, ACT = 5, 3
+# what meta.json says about the data itself (name, provenance and created differ by design)
+META_KEYS = ("format_version", "env_id", "task", "fps", "obs_dim", "action_dim", "obs_names",
+             "action_names", "num_episodes", "num_steps", "episode_length", "success_labels",
+             "success_rate", "stats")
+
+
+def toy_steps(lengths=(6, 1, 9, 4), fps=20, seed=0) -> Steps:
+    """Episodes ending every way: terminated, cut off, both at once, and a one-step one."""
+    rng = np.random.default_rng(seed)
+    episodes = []
+    for i, n in enumerate(lengths):
+        term, trunc = np.zeros(n, bool), np.zeros(n, bool)
+        term[-1] = i % 3 != 1
+        trunc[-1] = i % 3 != 0
+        episodes.append(Episode.build(rng.normal(size=(n, OBS)) * 10, rng.uniform(-1, 1, (n, ACT)),
+                                      rng.normal(size=n), term, trunc, rng.random(n) > 0.5,
+                                      seed=[7, None, 2 ** 40, 0][i % 4]))
+    return Steps.from_episodes(episodes, fps)
+
+
+def make_dataset(root: Path, name: str, steps: Steps | None = None, fps: float = 20,
+                 names: bool = True, success: bool = True, env_id: str | None = "Toy-v0",
+                 task: str | None = None) -> Path:
+    steps = steps or toy_steps(fps=fps)
+    meta = build_meta(steps, name, fps, {"source": "test", "license": "made up for the test"},
+                      env_id=env_id, task=task,
+                      obs_names=[f"joint_{i}" for i in range(OBS)] if names else None,
+                      action_names=["x", "y", "z"] if names else None, success_labels=success)
+    folder = root / name
+    folder.mkdir()
+    write_dataset(folder, steps, meta)
+    return folder
+
+
+def same_dataset(a: Path, b: Path) -> None:
+    """steps.parquet, meta.json (what it says of the data) and the MCAP's seeds are equal."""
+    sa, sb = load_steps(a), load_steps(b)
+    assert sa.differences(sb) == []
+    for name in Steps.COLUMNS:
+        assert getattr(sa, name).dtype == getattr(sb, name).dtype, name
+    assert pq.read_schema(a / "steps.parquet").remove_metadata() == \
+        pq.read_schema(b / "steps.parquet").remove_metadata()
+    ma, mb = load_meta(a), load_meta(b)
+    assert {k: ma[k] for k in META_KEYS} == {k: mb[k] for k in META_KEYS}
+    assert read_episode_seeds(a / "episodes.mcap") == read_episode_seeds(b / "episodes.mcap")
+
+
+def round_trip(workdirs, tmp_path, name: str, *extra) -> tuple[Path, Path]:
+    out = tmp_path / f"{name}-lerobot"
+    res = invoke("export", "lerobot", name, "--out", out, *extra)
+    assert res.exit_code == 0, res.output
+    res = invoke("ingest", f"lerobot:{out}", "--name", f"{name}-back")
+    assert res.exit_code == 0, res.output
+    back = workdirs[0] / f"{name}-back"
+    assert invoke("datasets", "verify", back.name).exit_code == 0
+    return out, back
+
+
+@pytest.mark.parametrize("extra", [[], ["--data-file-size-mb", "0.0005"]], ids=["one-file", "many-files"])
+def test_round_trip_is_exact(workdirs, tmp_path, extra):
+    src = make_dataset(workdirs[0], "toy")
+    out, back = round_trip(workdirs, tmp_path, "toy", *extra)
+    same_dataset(src, back)
+    n_files = len(list((out / "data").rglob("*.parquet")))
+    assert n_files == (1 if not extra else 4)        # whole episodes per file
+    prov = load_meta(back)["provenance"]
+    assert prov["source"] == "lerobot" and prov["folder"] == str(out.resolve())
+    assert len(prov["sha256"]) == 64 and "meta/info.json" in prov["files"]
+    assert sum(k.startswith("data/") for k in prov["files"]) == n_files
+    assert prov["exported_from"]["source"] == "test"
+    assert prov["license"] == "made up for the test"   # the original's, carried through
+
+
+def test_round_trip_without_names_success_labels_or_env(workdirs, tmp_path):
+    steps = toy_steps(fps=7)
+    steps.success[:] = False                      # no labels: no step marked successful
+    src = make_dataset(workdirs[0], "bare", steps, names=False, success=False, env_id=None, fps=7)
+    out, back = round_trip(workdirs, tmp_path, "bare")
+    same_dataset(src, back)
+    info = json.loads((out / "meta/info.json").read_text())
+    assert "next.success" not in info["features"] and info["fps"] == 7
+    assert info["features"]["observation.state"]["names"] is None
+    meta = load_meta(back)
+    assert meta["success_labels"] is False and meta["success_rate"] is None
+
+
+def test_chunk_folders_roll_over(tmp_path):
+    """chunks_size files per chunk folder, then chunk-001 (update_chunk_file_indices)."""
+    steps = toy_steps(lengths=(3, 4, 5, 2, 6))
+    write_lerobot(tmp_path, steps, LeRobotExport(fps=20, task="t", chunks_size=2,
+                                                 data_files_size_in_mb=1e-6))
+    files = sorted(str(p.relative_to(tmp_path)) for p in (tmp_path / "data").rglob("*.parquet"))
+    assert files == ["data/chunk-000/file-000.parquet", "data/chunk-000/file-001.parquet",
+                     "data/chunk-001/file-000.parquet", "data/chunk-001/file-001.parquet",
+                     "data/chunk-002/file-000.parquet"]
+    back = Steps.from_episodes(read_lerobot(tmp_path).episodes, 20)
+    assert steps.differences(back) == []
+
+
+def door_demos(shared_data) -> Path:
+    path = shared_data / "adroit/door-v0_demos.pickle"
+    if not path.is_file():
+        pytest.skip(f"{path} not found (the hand_dapg door demonstrations; see datasets/README.md)")
+    return path
+
+
+def test_door_human_round_trip(workdirs, tmp_path, shared_data):
+    res = invoke("ingest", f"dapg:{door_demos(shared_data)}", "--name", "door-human")
+    assert res.exit_code == 0, res.output
+    out, back = round_trip(workdirs, tmp_path, "door-human")
+    same_dataset(workdirs[0] / "door-human", back)
+    meta = load_meta(back)
+    assert (meta["num_episodes"], meta["num_steps"], meta["fps"]) == (25, 6729, 100.0)
+    assert (meta["env_id"], meta["task"]) == ("AdroitHandDoor-v1", "adroit-door")
+    info = json.loads((out / "meta/info.json").read_text())
+    assert (info["total_episodes"], info["total_frames"], info["fps"]) == (25, 6729, 100)
+    assert info["features"]["observation.state"]["shape"] == [39]
+    assert info["features"]["action"]["shape"] == [28]
+
+
+# --- the layout, as LeRobot v3.0 has it -------------------------------------------------
+
+def test_layout_matches_lerobot_v3(workdirs, tmp_path):
+    make_dataset(workdirs[0], "toy")
+    out = tmp_path / "toy-lerobot"
+    assert invoke("export", "lerobot", "toy", "--out", out).exit_code == 0
+    steps = load_steps(workdirs[0] / "toy")
+    n, e = len(steps), steps.num_episodes
+    assert sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file()) == [
+        "data/chunk-000/file-000.parquet", "meta/bridger.json",
+        "meta/episodes/chunk-000/file-000.parquet", "meta/info.json", "meta/stats.json",
+        "meta/tasks.parquet"]
+    info = json.loads((out / "meta/info.json").read_text())
+    assert list(info) == ["codebase_version", "robot_type", "total_episodes", "total_frames",
+                          "total_tasks", "chunks_size", "data_files_size_in_mb",
+                          "video_files_size_in_mb", "fps", "splits", "data_path", "video_path",
+                          "features"]
+    assert info["codebase_version"] == "v3.0" and info["video_path"] is None
+    assert (info["total_episodes"], info["total_frames"], info["total_tasks"]) == (e, n, 1)
+    assert (info["chunks_size"], info["data_files_size_in_mb"]) == (1000, 100)
+    assert info["splits"] == {"train": f"0:{e}"} and isinstance(info["fps"], int)
+    assert info["data_path"] == "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+    want = {"observation.state": ("float32", [OBS]), "action": ("float32", [ACT]),
+            "next.reward": ("float64", [1]), "next.done": ("bool", [1]),
+            "next.terminated": ("bool", [1]), "next.truncated": ("bool", [1]),
+            "next.success": ("bool", [1]), "timestamp": ("float32", [1]),
+            "frame_index": ("int64", [1]), "episode_index": ("int64", [1]),
+            "index": ("int64", [1]), "task_index": ("int64", [1])}
+    assert {k: (v["dtype"], v["shape"]) for k, v in info["features"].items()} == want
+    assert list(info["features"])[-5:] == ["timestamp", "frame_index", "episode_index", "index",
+                                           "task_index"]      # DEFAULT_FEATURES come last
+    assert info["features"]["observation.state"]["names"] == [f"joint_{i}" for i in range(OBS)]
+    assert info["features"]["action"]["names"] == ["x", "y", "z"]
+
+    data = pq.read_table(out / "data/chunk-000/file-000.parquet")
+    arrow = {"float32": pa.float32(), "float64": pa.float64(), "bool": pa.bool_(), "int64": pa.int64()}
+    for key, (dtype, shape) in want.items():
+        typ = data.schema.field(key).type
+        if shape == [1]:
+            assert typ == arrow[dtype], key                   # datasets.Value: a plain column
+        else:
+            assert pa.types.is_fixed_size_list(typ) and typ.list_size == shape[0], key
+            assert typ.value_type == arrow[dtype], key        # datasets.Sequence(length=n)
+    assert data.column_names == list(want)
+    hf = json.loads(data.schema.metadata[b"huggingface"])["info"]["features"]
+    assert hf["observation.state"] == {"feature": {"dtype": "float32", "_type": "Value"},
+                                       "length": OBS, "_type": "Sequence"}
+    assert hf["next.reward"] == {"dtype": "float64", "_type": "Value"}
+    assert pq.ParquetFile(out / "data/chunk-000/file-000.parquet").metadata.num_row_groups == e
+    np.testing.assert_array_equal(data["index"].to_numpy(), np.arange(n))
+    np.testing.assert_array_equal(data["timestamp"].to_numpy(), steps.timestamp.astype(np.float32))
+    np.testing.assert_array_equal(data["next.done"].to_numpy(), steps.terminated | steps.truncated)
+
+    eps = pq.read_table(out / "meta/episodes/chunk-000/file-000.parquet")
+    assert eps.column_names[:7] == ["episode_index", "tasks", "length", "data/chunk_index",
+                                    "data/file_index", "dataset_from_index", "dataset_to_index"]
+    assert eps.column_names[-2:] == ["meta/episodes/chunk_index", "meta/episodes/file_index"]
+    assert eps.schema.field("tasks").type == pa.list_(pa.string())
+    for c in ("episode_index", "length", "data/chunk_index", "dataset_from_index"):
+        assert eps.schema.field(c).type == pa.int64()
+    bounds = steps.episode_bounds()
+    assert eps["dataset_from_index"].to_pylist() == bounds[:, 0].tolist()
+    assert eps["dataset_to_index"].to_pylist() == bounds[:, 1].tolist()
+    assert eps["length"].to_pylist() == np.diff(bounds, axis=1)[:, 0].tolist()
+    stats_keys = ["min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99"]
+    for key in want:
+        for stat in stats_keys:
+            assert f"stats/{key}/{stat}" in eps.column_names, (key, stat)
+    first = eps.slice(0, 1).to_pylist()[0]
+    x0 = steps.observation[bounds[0, 0]:bounds[0, 1]].astype(np.float64)
+    np.testing.assert_allclose(first["stats/observation.state/mean"], x0.mean(0), rtol=1e-12)
+    assert first["stats/observation.state/count"] == [int(bounds[0, 1] - bounds[0, 0])]
+
+    stats = json.loads((out / "meta/stats.json").read_text())
+    assert set(stats) == set(want)
+    for key in want:
+        assert list(stats[key]) == stats_keys
+    np.testing.assert_allclose(stats["action"]["max"], steps.action.max(0), rtol=0, atol=0)
+    assert stats["observation.state"]["count"] == [n]
+
+    tasks = pq.read_table(out / "meta/tasks.parquet")
+    assert tasks.column_names == ["task_index", "__index_level_0__"]
+    assert tasks.to_pylist() == [{"task_index": 0, "__index_level_0__": "Toy-v0"}]
+    assert json.loads(tasks.schema.metadata[b"pandas"])["index_columns"] == ["__index_level_0__"]
+
+
+# --- Rerun's LeRobot loader -------------------------------------------------------------
+
+RERUN_PROBE = """
+import json, sys
+import rerun as rr
+from rerun.chunk import RrdReader
+folder, rrd = sys.argv[1], sys.argv[2]
+rec = rr.RecordingStream("bridger-lerobot-check")
+rec.save(rrd)
+rec.log_file_from_path(folder)
+rec.flush()
+rec.disconnect()
+reader = RrdReader(rrd)
+out = {}
+for store in reader.recordings():
+    if not store.recording_id.startswith("episode_"):
+        continue
+    for chunk in reader.stream(store=store).to_chunks():
+        batch = chunk.to_record_batch()
+        entry = out.setdefault(store.recording_id, {}).setdefault(chunk.entity_path, {})
+        if chunk.is_static and "SeriesLines:names" in batch.schema.names:
+            entry["names"] = [x for cell in batch.column("SeriesLines:names").to_pylist() for x in cell]
+        elif "Scalars:scalars" in batch.schema.names:
+            entry.setdefault("frame", []).extend(batch.column("frame_index").cast("int64").to_pylist())
+            entry.setdefault("values", []).extend(batch.column("Scalars:scalars").to_pylist())
+print(json.dumps(out))
+"""
+
+
+def test_rerun_loader_reads_the_export(workdirs, tmp_path):
+    make_dataset(workdirs[0], "toy")
+    out = tmp_path / "toy-lerobot"
+    assert invoke("export", "lerobot", "toy", "--out", out).exit_code == 0
+    res = subprocess.run([sys.executable, "-c", RERUN_PROBE, str(out), str(tmp_path / "toy.rrd")],
+                         capture_output=True, text=True, timeout=120, env={"RERUN_ANALYTICS": "false",
+                                                                           "PATH": "/usr/bin:/bin"})
+    assert res.returncode == 0, res.stderr
+    seen = json.loads(res.stdout.strip().splitlines()[-1])
+    steps = load_steps(workdirs[0] / "toy")
+    assert sorted(seen) == [f"episode_{i}" for i in range(steps.num_episodes)]
+    for e, (start, end) in enumerate(steps.episode_bounds()):
+        ep = seen[f"episode_{e}"]
+        for entity, column in (("/observation.state", steps.observation), ("/action", steps.action),
+                               ("/next.reward", steps.reward[:, None])):
+            assert ep[entity]["frame"] == list(range(end - start)), (e, entity)
+            np.testing.assert_array_equal(np.asarray(ep[entity]["values"]), column[start:end])
+        assert ep["/observation.state"]["names"] == [f"joint_{i}" for i in range(OBS)]
+
+
+# --- bad input --------------------------------------------------------------------------
+
+def fails(workdirs, *args, says: str):
+    res = invoke(*args)
+    text = " ".join(res.output.split())
+    assert res.exit_code == 2, res.output
+    assert says in text, res.output
+    left = [p.name for p in workdirs[0].iterdir() if p.name not in ("toy",)]
+    assert left == [], left
+    return text
+
+
+@pytest.fixture()
+def exported(workdirs, tmp_path) -> Path:
+    make_dataset(workdirs[0], "toy")
+    out = tmp_path / "toy-lerobot"
+    assert invoke("export", "lerobot", "toy", "--out", out).exit_code == 0
+    return out
+
+
+def test_missing_info_json(workdirs, exported):
+    (exported / "meta/info.json").unlink()
+    fails(workdirs, "ingest", f"lerobot:{exported}", "--name", "x",
+          says=f"{exported / 'meta/info.json'}: missing")
+
+
+def test_wrong_codebase_version(workdirs, exported):
+    info_path = exported / "meta/info.json"
+    info = json.loads(info_path.read_text())
+    info["codebase_version"] = "v2.1"
+    info_path.write_text(json.dumps(info))
+    fails(workdirs, "ingest", f"lerobot:{exported}", "--name", "x",
+          says=f"{info_path}: codebase_version 'v2.1'")
+
+
+def test_missing_feature(workdirs, exported):
+    info_path = exported / "meta/info.json"
+    info = json.loads(info_path.read_text())
+    del info["features"]["action"]
+    info_path.write_text(json.dumps(info))
+    fails(workdirs, "ingest", f"lerobot:{exported}", "--name", "x",
+          says=f"{info_path}: features lack 'action'")
+
+
+def test_non_finite_values(workdirs, exported):
+    path = exported / "data/chunk-000/file-000.parquet"
+    t = pq.read_table(path)
+    obs = t["observation.state"].combine_chunks()
+    values = obs.flatten().to_numpy().copy()
+    values[OBS * 8 + 2] = math.nan                 # a step of episode 2
+    fixed = pa.FixedSizeListArray.from_arrays(pa.array(values), OBS)
+    pq.write_table(t.set_column(0, pa.field("observation.state", fixed.type), fixed), path)
+    fails(workdirs, "ingest", f"lerobot:{exported}", "--name", "x",
+          says=f"{path}: episode 2: observations hold 1 NaN or infinite values")
+
+
+def test_damaged_data_file(workdirs, exported):
+    path = exported / "data/chunk-000/file-000.parquet"
+    path.write_bytes(path.read_bytes()[:200])
+    fails(workdirs, "ingest", f"lerobot:{exported}", "--name", "x",
+          says=f"{path}: not a readable Parquet file")
+
+
+def test_not_a_folder(workdirs, tmp_path):
+    fails(workdirs, "ingest", f"lerobot:{tmp_path / 'nope'}", "--name", "x",
+          says=f"{tmp_path / 'nope'}: no such folder")
+    (tmp_path / "f.json").write_text("{}")
+    fails(workdirs, "ingest", f"lerobot:{tmp_path / 'f.json'}", "--name", "x", says="is a file")
+
+
+def test_export_refuses_an_existing_folder(workdirs, exported, tmp_path):
+    fails(workdirs, "export", "lerobot", "toy", "--out", exported, says="already exists")
+    assert invoke("export", "lerobot", "toy", "--out", exported, "--overwrite").exit_code == 0
+    other = tmp_path / "precious"
+    other.mkdir()
+    (other / "notes.txt").write_text("keep me")
+    fails(workdirs, "export", "lerobot", "toy", "--out", other, "--overwrite",
+          says="not a LeRobot dataset")
+    assert (other / "notes.txt").read_text() == "keep me"
+
+
+def test_export_refuses_a_fractional_fps(workdirs, tmp_path):
+    make_dataset(workdirs[0], "toy", fps=12.5)
+    out = tmp_path / "frac"
+    fails(workdirs, "export", "lerobot", "toy", "--out", out, says="fps 12.5 is not a whole number")
+    assert not out.exists() and list(tmp_path.glob(".frac*")) == []
+
+
+def test_export_unknown_dataset(workdirs, tmp_path):
+    fails(workdirs, "export", "lerobot", "nothing", "--out", tmp_path / "o", says="no dataset named 'nothing'")
