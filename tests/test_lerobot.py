@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -164,6 +165,8 @@ def test_layout_matches_lerobot_v3(workdirs, tmp_path):
     assert info["codebase_version"] == "v3.0" and info["video_path"] is None
     assert (info["total_episodes"], info["total_frames"], info["total_tasks"]) == (e, n, 1)
     assert (info["chunks_size"], info["data_files_size_in_mb"]) == (1000, 100)
+    assert all(isinstance(info[k], int) for k in ("fps", "chunks_size", "data_files_size_in_mb",
+                                                   "video_files_size_in_mb", "total_frames"))
     assert info["splits"] == {"train": f"0:{e}"} and isinstance(info["fps"], int)
     assert info["data_path"] == "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
     want = {"observation.state": ("float32", [OBS]), "action": ("float32", [ACT]),
@@ -264,8 +267,8 @@ def test_rerun_loader_reads_the_export(workdirs, tmp_path):
     out = tmp_path / "toy-lerobot"
     assert invoke("export", "lerobot", "toy", "--out", out).exit_code == 0
     res = subprocess.run([sys.executable, "-c", RERUN_PROBE, str(out), str(tmp_path / "toy.rrd")],
-                         capture_output=True, text=True, timeout=120, env={"RERUN_ANALYTICS": "false",
-                                                                           "PATH": "/usr/bin:/bin"})
+                         capture_output=True, text=True, timeout=120,
+                         env={**os.environ, "RERUN_ANALYTICS": "false"})
     assert res.returncode == 0, res.stderr
     seen = json.loads(res.stdout.strip().splitlines()[-1])
     steps = load_steps(workdirs[0] / "toy")
@@ -369,3 +372,31 @@ def test_export_refuses_a_fractional_fps(workdirs, tmp_path):
 
 def test_export_unknown_dataset(workdirs, tmp_path):
     fails(workdirs, "export", "lerobot", "nothing", "--out", tmp_path / "o", says="no dataset named 'nothing'")
+
+
+def test_reads_a_plain_lerobot_folder(workdirs, exported):
+    """A folder as LeRobot's own recorders write it: `next.done` and `next.truncated` only,
+    variable-length list columns, a video feature, no meta/bridger.json."""
+    (exported / "meta/bridger.json").unlink()
+    info_path = exported / "meta/info.json"
+    info = json.loads(info_path.read_text())
+    del info["features"]["next.terminated"]
+    info["features"]["observation.images.top"] = {"dtype": "video", "shape": [8, 8, 3],
+                                                  "names": ["height", "width", "channels"]}
+    info_path.write_text(json.dumps(info))
+    path = exported / "data/chunk-000/file-000.parquet"
+    t = pq.read_table(path).drop_columns(["next.terminated"])
+    for name in ("observation.state", "action"):
+        i = t.column_names.index(name)
+        t = t.set_column(i, name, t[name].cast(pa.list_(pa.float32())))
+    pq.write_table(t, path)
+    res = invoke("ingest", f"lerobot:{exported}", "--name", "plain")
+    assert res.exit_code == 0, res.output
+    src, back = load_steps(workdirs[0] / "toy"), load_steps(workdirs[0] / "plain")
+    assert src.differences(back) == ["terminated: 1 values differ"]    # the step with both flags
+    np.testing.assert_array_equal(back.terminated, src.terminated & ~src.truncated)
+    meta = load_meta(workdirs[0] / "plain")
+    assert meta["env_id"] is None and meta["fps"] == 20.0
+    assert meta["obs_names"] == [f"joint_{i}" for i in range(OBS)]
+    assert meta["provenance"]["skipped_features"] == ["observation.images.top"]
+    assert "exported_from" not in meta["provenance"]

@@ -258,7 +258,7 @@ def write_lerobot(folder: str | Path, steps: Steps, spec: LeRobotExport) -> dict
     info = {
         "codebase_version": CODEBASE_VERSION, "robot_type": spec.robot_type,
         "total_episodes": steps.num_episodes, "total_frames": len(steps), "total_tasks": 1,
-        "chunks_size": spec.chunks_size, "data_files_size_in_mb": spec.data_files_size_in_mb,
+        "chunks_size": spec.chunks_size, "data_files_size_in_mb": _whole(spec.data_files_size_in_mb),
         "video_files_size_in_mb": DEFAULT_VIDEO_FILE_SIZE_IN_MB, "fps": fps,
         "splits": {"train": f"0:{steps.num_episodes}"}, "data_path": DATA_PATH,
         "video_path": None, "features": features,
@@ -267,6 +267,11 @@ def write_lerobot(folder: str | Path, steps: Steps, spec: LeRobotExport) -> dict
     _write_json(folder / SIDECAR_PATH, {"format": SIDECAR_FORMAT, "version": 1, **spec.sidecar})
     _write_json(folder / INFO_PATH, info)
     return info
+
+
+def _whole(x: float) -> int | float:
+    """An integer where the number is whole (LeRobot's info.json sizes are ints)."""
+    return int(x) if float(x).is_integer() else float(x)
 
 
 def _write_episodes(folder: Path, rows: list[dict], spec: LeRobotExport) -> None:
