@@ -427,6 +427,18 @@ def _read_episodes_meta(folder: Path) -> tuple[list[dict], list[Path]]:
     return rows, files
 
 
+def _episode_runs(ep: np.ndarray) -> dict[int, list[tuple[int, int]]]:
+    """{episode: [(start, end) of each run of its rows]} of a file's episode_index column."""
+    out: dict[int, list[tuple[int, int]]] = {}
+    if not len(ep):
+        return out
+    starts = np.flatnonzero(np.r_[True, ep[1:] != ep[:-1]])
+    ends = np.r_[starts[1:], len(ep)]
+    for a, b in zip(starts.tolist(), ends.tolist()):
+        out.setdefault(int(ep[a]), []).append((a, b))
+    return out
+
+
 def _sidecar(folder: Path) -> dict:
     path = folder / SIDECAR_PATH
     if not path.is_file():
@@ -471,25 +483,29 @@ def read_lerobot(folder: str | Path) -> SourceData:
     wanted = [c for c in (OBS, ACTION, REWARD, DONE, TERMINATED, TRUNCATED, SUCCESS, "timestamp",
                           "frame_index", "episode_index", "index") if c in features]
     tables: dict[Path, pa.Table] = {}
+    runs: dict[Path, dict[int, list[tuple[int, int]]]] = {}
     episodes = []
     for r in meta_rows:
         e = r["episode_index"]
-        path = folder / info["data_path"].format(chunk_index=r["data/chunk_index"],
-                                                 file_index=r["data/file_index"])
+        try:
+            path = folder / info["data_path"].format(chunk_index=r["data/chunk_index"],
+                                                     file_index=r["data/file_index"])
+        except (KeyError, IndexError, ValueError) as exc:
+            raise DataError(f"{info_path}: data_path {info['data_path']!r} is not a "
+                            f"chunk_index/file_index template ({exc})") from None
         if path not in tables:
-            tables[path] = _read_parquet(path, wanted)
-            tables[path] = tables[path].filter(pc.is_valid(tables[path]["episode_index"]))
-        t = tables[path]
-        ep_col = t.column("episode_index").to_numpy()
-        rows = np.flatnonzero(ep_col == e)
+            t = _read_parquet(path, wanted)
+            tables[path] = t = t.filter(pc.is_valid(t["episode_index"]))
+            runs[path] = _episode_runs(t.column("episode_index").to_numpy())
         where = f"{path}: episode {e}"
-        if len(rows) != r["length"] or (len(rows) and rows[-1] - rows[0] + 1 != len(rows)):
-            raise DataError(f"{where}: {len(rows)} rows (contiguous: "
-                            f"{bool(len(rows) and rows[-1] - rows[0] + 1 == len(rows))}); "
-                            f"the episode metadata says length {r['length']}")
-        t = t.slice(int(rows[0]), len(rows))
+        found = runs[path].get(e, [])
+        n = found[0][1] - found[0][0] if found else 0
+        if len(found) != 1 or n != r["length"]:
+            raise DataError(f"{where}: {sum(b - a for a, b in found)} rows in {len(found)} "
+                            f"run(s); the episode metadata says {r['length']} rows in one")
+        t = tables[path].slice(found[0][0], n)
         frame = _scalars(t, "frame_index", path)
-        if not np.array_equal(frame, np.arange(len(rows))):
+        if not np.array_equal(frame, np.arange(n)):
             raise DataError(f"{where}: frame_index does not count 0, 1, 2, ... in file order")
         ts = _scalars(t, "timestamp", path)
         if ts is not None:
@@ -502,7 +518,7 @@ def read_lerobot(folder: str | Path) -> SourceData:
                                 f"frame_index / fps = {expect[k]} (fps {fps:g})")
         if "dataset_from_index" in r and "index" in t.column_names:
             index = _scalars(t, "index", path)
-            if not np.array_equal(index, r["dataset_from_index"] + np.arange(len(rows))):
+            if not np.array_equal(index, r["dataset_from_index"] + np.arange(n)):
                 raise DataError(f"{where}: index does not run from dataset_from_index "
                                 f"{r['dataset_from_index']}")
         done, term, trunc = (_scalars(t, k, path) for k in (DONE, TERMINATED, TRUNCATED))
