@@ -89,6 +89,12 @@ def _root(version: bool = typer.Option(False, "--version", callback=_version, is
     """BRIDGeR: refine a source policy into the expert's with stochastic interpolants."""
 
 
+def load_stage(name: str):
+    """A stage module, imported when its command runs: stages load torch and MuJoCo, and
+    `bridger --help` must not (tests/test_cli_startup.py)."""
+    return importlib.import_module(f"stages.{name}")
+
+
 COMMAND_MODULES = ["cli.toy", "cli.data", "cli.export", "cli.sources", "cli.train", "cli.evaluate", "cli.demo", "cli.grasp_study", "cli.grasp"]
 
 

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import contextlib
-import importlib
 import json
 import os
 import shutil
@@ -16,17 +15,12 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from cli.app import App, app
+from cli.app import App, app, load_stage
 
 console = Console()
 datasets_app = App(help="List, inspect and verify datasets under $BRIDGER_DATASETS.",
                            invoke_without_command=True, no_args_is_help=False)
 app.add_typer(datasets_app, name="datasets")
-
-
-def _stage(name: str):
-    """A stage module, imported when a command runs (they load torch and MuJoCo; --help must not)."""
-    return importlib.import_module(f"stages.{name}")
 
 
 @contextlib.contextmanager
@@ -56,7 +50,7 @@ def ingest(
     overwrite: bool = typer.Option(False, help="replace an existing dataset of that name"),
 ) -> None:
     """Ingest demonstrations into $BRIDGER_DATASETS/NAME (episodes.mcap, steps.parquet, meta.json)."""
-    ingest_stage, datasets_stage = _stage("ingest"), _stage("datasets")
+    ingest_stage, datasets_stage = load_stage("ingest"), load_stage("datasets")
     cfg = ingest_stage.IngestConfig(source=source, name=name, task=task, policy=policy,
                                     episodes=episodes, action_noise=action_noise, seed=seed,
                                     obs_key=obs_key, fps=fps, license=license, overwrite=overwrite)
@@ -76,10 +70,10 @@ def datasets_list(ctx: typer.Context) -> None:
     """List datasets with their size and source (run with no subcommand)."""
     if ctx.invoked_subcommand is not None:
         return
-    datasets_stage = _stage("datasets")
+    datasets_stage = load_stage("datasets")
     rows = datasets_stage.list_datasets()
     if not rows:
-        console.print(f"no datasets under {_stage('ingest').datasets_dir()}")
+        console.print(f"no datasets under {load_stage('ingest').datasets_dir()}")
         return
     table = Table("name", "env", "episodes", "steps", "size", "source")
     for r in rows:
@@ -100,7 +94,7 @@ def _short(values: list, n: int = 4) -> str:
 def datasets_show(name: str = typer.Argument(..., help="dataset name"),
                   json_out: bool = typer.Option(False, "--json", help="print meta.json as is")) -> None:
     """Print a dataset's meta.json readably."""
-    meta = _stage("datasets").show(name)
+    meta = load_stage("datasets").show(name)
     if json_out:
         typer.echo(json.dumps(meta, indent=2))
         return
@@ -120,7 +114,7 @@ def datasets_show(name: str = typer.Argument(..., help="dataset name"),
 @datasets_app.command("verify")
 def datasets_verify(name: str = typer.Argument(..., help="dataset name")) -> None:
     """Re-read the MCAP, rebuild the table and check it equals steps.parquet and meta.json."""
-    problems = _stage("datasets").verify(name)
+    problems = load_stage("datasets").verify(name)
     if problems:
         for p in problems:
             console.print(f"[red]✗[/red] {p}")
@@ -136,7 +130,7 @@ def _rerun_binary() -> str:
 @app.command()
 def view(target: str = typer.Argument(..., help="dataset name, run name or folder, or a path to an .mcap or .rrd")) -> None:
     """Open a dataset, a run's recording (rollouts.rrd, toy.rrd, grasps.rrd) or an .mcap/.rrd in the Rerun viewer; without a display, print the command."""
-    path = _stage("datasets").view_target(target)
+    path = load_stage("datasets").view_target(target)
     cmd = [_rerun_binary(), str(path)]
     if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         typer.echo("no display; open it with the desktop viewer:\n  " + " ".join(cmd)

@@ -6,8 +6,7 @@ from typing import Optional
 import typer
 from rich.console import Console
 
-from cli.app import App, app
-from cli.data import _stage
+from cli.app import App, app, load_stage
 
 console = Console()
 export_app = App(help="Write a dataset in another format (lerobot: a LeRobot v3.0 dataset folder).",
@@ -27,7 +26,7 @@ def export_lerobot(
         100.0, "--data-file-size-mb", help="start a new data file before one reaches this size (LeRobot's default 100)"),
 ) -> None:
     """Write dataset NAME as a LeRobot v3.0 dataset folder; `bridger ingest lerobot:DIR` reads it back."""
-    stage = _stage("export")
+    stage = load_stage("export")
     cfg = stage.ExportConfig(dataset=name, out=out, format="lerobot", overwrite=overwrite,
                              robot_type=robot_type, task_text=task_text,
                              data_files_size_in_mb=data_file_size_mb)
