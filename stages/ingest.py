@@ -124,7 +124,8 @@ def _read_source(kind: str, where: str, cfg: IngestConfig, progress) -> tuple[re
         data = readers.read_minari(where, obs_key=cfg.obs_key)
         prov = {"source": kind, "dataset_id": data.info.get("dataset_id"),
                 "folder": data.info["folder"], "reader": data.info["reader"],
-                "sha256": sha256_file(Path(data.info["folder"]) / readers.MINARI_FILE)}
+                "sha256": sha256_file(Path(data.info["folder"]) / readers.MINARI_FILE),
+                "minari": data.info.get("minari", {})}
         return data, prov
     return _rollout(where, cfg, progress)
 

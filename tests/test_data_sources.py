@@ -32,7 +32,7 @@ def make_episodes(lengths, seed=0):
              "succ": rng.random(n + 1) > 0.5} for i, n in enumerate(lengths)]
 
 
-def write_minari(root: Path, dataset_id: str, episodes, dict_obs: bool = False) -> Path:
+def write_minari(root: Path, dataset_id: str, episodes, dict_obs: bool = False, extra_meta: dict | None = None) -> Path:
     """Minari 0.5's HDF5 layout: ROOT/ID/data/{metadata.json, main_data.hdf5}, one group a
     episode with N+1 observations, N actions/rewards/terminations/truncations, infos."""
     data = root / dataset_id / "data"
@@ -47,6 +47,7 @@ def write_minari(root: Path, dataset_id: str, episodes, dict_obs: bool = False) 
         "action_space": json.dumps(_box((ACT,), "float32")),
         "env_spec": EnvSpec("TinyToy-v0", max_episode_steps=200,
                             entry_point="tiny.toy:TinyToyEnv").to_json(),
+        **(extra_meta or {}),
     }))
     with h5py.File(data / "main_data.hdf5", "w", track_order=True) as f:
         for i, e in enumerate(episodes):
@@ -98,6 +99,41 @@ def test_minari_layout_is_real_and_ingests(tmp_path, workdirs, monkeypatch, dict
     meta = load_meta(folder)
     assert meta["env_id"] == "TinyToy-v0" and meta["provenance"]["dataset_id"] == "test/door/tiny-v0"
     assert invoke("datasets", "verify", "tiny").exit_code == 0
+
+
+@pytest.mark.parametrize("use_package", [True, False])
+def test_minari_ingest_keeps_seeds_labels_and_metadata(tmp_path, workdirs, monkeypatch, use_package):
+    """Seeds come through (both readers), all-False success is a label (success_rate 0.0, not
+    "no labels"), and the dataset's author / algorithm / description / spaces / version stay
+    in the provenance."""
+    import pipeline.data.readers as readers
+    from pipeline.data.mcap_io import read_episode_seeds
+    monkeypatch.setattr(readers, "_have_minari", lambda: use_package)
+    episodes = make_episodes([5, 3])
+    for e in episodes:
+        e["succ"][:] = False
+    extra = {"author": "A. Person", "algorithm_name": "scripted", "description": "two episodes",
+             "code_permalink": "https://example.org/x"}
+    data = write_minari(tmp_path / "m", "ns/never-v0", episodes, extra_meta=extra)
+    result = invoke("ingest", f"minari:{data}", "--name", "never")
+    assert result.exit_code == 0, result.output
+    folder = workdirs[0] / "never"
+    meta = load_meta(folder)
+    assert meta["success_labels"] is True and meta["success_rate"] == 0.0
+    carried = meta["provenance"]["minari"]
+    assert {k: carried[k] for k in extra} == extra and carried["minari_version"] == "0.5.4"
+    assert json.loads(carried["action_space"])["shape"] == [ACT]
+    assert read_episode_seeds(folder / "episodes.mcap") == [100, 101]
+
+
+def test_minari_without_success_infos_has_no_labels(tmp_path, workdirs):
+    episodes = make_episodes([4])
+    data = write_minari(tmp_path / "m", "ns/nolabels-v0", episodes)
+    with h5py.File(data / "main_data.hdf5", "a") as f:
+        del f["episode_0"]["infos"]
+    assert invoke("ingest", f"minari:{data}", "--name", "nolabels").exit_code == 0
+    meta = load_meta(workdirs[0] / "nolabels")
+    assert meta["success_labels"] is False and meta["success_rate"] is None
 
 
 @pytest.mark.parametrize("use_package", [True, False])

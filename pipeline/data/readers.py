@@ -134,13 +134,30 @@ def _read_minari_package(folder: Path, obs_key: str) -> list[Episode]:
     import minari  # noqa: PLC0415
 
     dataset = minari.MinariDataset(folder)
+    seeds = _minari_seeds(folder / MINARI_FILE)   # EpisodeData carries no seed; the file does
     episodes = []
     for ep in dataset.iterate_episodes():
         where = f"{folder / MINARI_FILE}: episode_{ep.id}"
         obs = _pick_observation(ep.observations, obs_key, where)
-        episodes.append(_minari_episode(obs, ep.actions, ep.rewards, ep.terminations,
-                                        ep.truncations, _success_from_infos(ep.infos), where))
+        episode = _minari_episode(obs, ep.actions, ep.rewards, ep.terminations,
+                                  ep.truncations, _success_from_infos(ep.infos), where)
+        episode.seed = seeds.get(f"episode_{ep.id}")
+        episodes.append(episode)
     return episodes
+
+
+def _minari_seeds(path: Path) -> dict[str, int]:
+    """{episode group: reset seed} for the episodes whose group records one."""
+    with h5py.File(path, "r") as f:
+        return {name: int(f[name].attrs["seed"]) for name in _episode_order(f.keys())
+                if "seed" in f[name].attrs and np.isfinite(f[name].attrs["seed"])}
+
+
+def _minari_has_labels(path: Path) -> bool:
+    """Whether the episodes record success (infos/success): all-False is a label too."""
+    with h5py.File(path, "r") as f:
+        names = _episode_order(f.keys())
+        return bool(names) and all("infos" in f[n] and "success" in f[n]["infos"] for n in names)
 
 
 def _have_minari() -> bool:
@@ -169,10 +186,18 @@ def read_minari(id_or_path: str, obs_key: str = "observation", use_package: bool
     env_id = None
     if isinstance(meta.get("env_spec"), str):
         env_id = json.loads(meta["env_spec"]).get("id")
+    carried = {k: meta[k] for k in MINARI_CARRIED if meta.get(k) not in (None, "")}
     return SourceData(episodes, env_id, info={
         "format": "minari", "dataset_id": meta.get("dataset_id"),
         "minari_version": meta.get("minari_version"), "reader": "minari" if use_package else "h5py",
-        "folder": str(folder)})
+        "folder": str(folder), "success_labels": _minari_has_labels(folder / MINARI_FILE),
+        "minari": carried})
+
+
+# metadata.json fields a dataset keeps in its provenance (the spaces as Minari serialised them)
+MINARI_CARRIED = ("dataset_id", "minari_version", "author", "author_email", "code_permalink", "algorithm_name",
+                  "description", "requirements", "dataset_size", "total_episodes", "total_steps",
+                  "observation_space", "action_space", "env_spec", "eval_env_spec", "ref_min_score", "ref_max_score")
 
 
 # --- D4RL -----------------------------------------------------------------------------
@@ -232,4 +257,4 @@ def read_d4rl(path: str | Path) -> SourceData:
                                       where=f"{path}: episode {i}"))
     if isinstance(env_id, bytes):
         env_id = env_id.decode()
-    return SourceData(episodes, env_id, info={"format": "d4rl-hdf5"})
+    return SourceData(episodes, env_id, info={"format": "d4rl-hdf5", "success_labels": success is not None})
