@@ -153,6 +153,7 @@ def collect_scripted(name: str, b: Budget, overwrite: bool, log: Log, start: Sta
     from pipeline.data.collect import collect_successful  # noqa: PLC0415
     from pipeline.data.dataset import build_meta, write_dataset  # noqa: PLC0415
     from pipeline.data.steps import Steps  # noqa: PLC0415
+    from pipeline.envs.names import dimension_names  # noqa: PLC0415
     from pipeline.envs.registry import get_task  # noqa: PLC0415
     from pipeline.sources.scripted import ScriptedDoorExpert  # noqa: PLC0415
 
@@ -175,7 +176,9 @@ def collect_scripted(name: str, b: Budget, overwrite: bool, log: Log, start: Sta
             "env_id": task.env_id, "first_seed": COLLECT_SEED, "episodes_tried": tried,
             "episodes_kept": len(kept), "kept": "successful episodes only", "action_noise": 0.0,
             "license": "generated here by the project's scripted expert"}
-    meta = build_meta(steps, name, task.fps, prov, env_id=task.env_id, task=TASK, success_labels=True)
+    obs_names, action_names = dimension_names(TASK)
+    meta = build_meta(steps, name, task.fps, prov, env_id=task.env_id, task=TASK, success_labels=True,
+                      obs_names=list(obs_names), action_names=list(action_names))
     with atomic_dir(final, overwrite=True) as tmp:
         write_dataset(tmp, steps, meta)
         write_json(tmp / "manifest.json", make_manifest(

@@ -16,6 +16,7 @@ from typing import Callable
 import numpy as np
 
 from pipeline.data import readers
+from pipeline.envs.names import dimension_names
 from pipeline.data.collect import collect
 from pipeline.data.lerobot import read_lerobot
 from pipeline.data.dataset import build_meta, write_dataset
@@ -163,13 +164,14 @@ def _build(cfg: IngestConfig, progress) -> tuple[Steps, dict]:
     if task:
         _check_dims(steps, task, where)
     prov["license"] = cfg.license or data.info.get("license") or LICENSES[kind]
+    names = dimension_names(task.name) if task else None      # the env's joint and actuator names
     success_labels = data.info["success_labels"] if "success_labels" in data.info else \
         (kind == "rollout" or bool(steps.success.any()))
     meta = build_meta(steps, cfg.name, fps, prov, env_id=data.env_id or (task and task.env_id),
                       task=task.name if task else data.info.get("task"),
                       success_labels=success_labels,
-                      obs_names=data.info.get("obs_names"),
-                      action_names=data.info.get("action_names"))
+                      obs_names=data.info.get("obs_names") or (names and list(names[0])),
+                      action_names=data.info.get("action_names") or (names and list(names[1])))
     return steps, meta
 
 
