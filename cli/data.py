@@ -128,9 +128,11 @@ def _rerun_binary() -> str:
 
 
 @app.command()
-def view(target: str = typer.Argument(..., help="dataset name, run name or folder, or a path to an .mcap or .rrd")) -> None:
+def view(target: str = typer.Argument(..., help="dataset name, run name or folder, or a path to an .mcap or .rrd"),
+         raw: bool = typer.Option(False, "--raw", help="a dataset: open its episodes.mcap as it is, not the "
+                                                       "plotted recording")) -> None:
     """Open a dataset, a run's recording (rollouts.rrd, toy.rrd, grasps.rrd) or an .mcap/.rrd in the Rerun viewer; without a display, print the command."""
-    path = load_stage("datasets").view_target(target)
+    path = load_stage("datasets").view_target(target, raw=raw)
     cmd = [_rerun_binary(), str(path)]
     if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         typer.echo("no display; open it with the desktop viewer:\n  " + " ".join(cmd)

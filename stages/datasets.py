@@ -1,6 +1,7 @@
 """Stages behind `bridger datasets` and `bridger view`: list, show, verify, locate."""
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 from pipeline.data.dataset import MCAP_FILE, load_meta, verify_dataset
@@ -50,10 +51,12 @@ def verify(name: str) -> list[str]:
         raise StageError(str(exc)) from exc
 
 
-def view_target(target: str) -> Path:
+def view_target(target: str, raw: bool = False) -> Path:
     """The file `bridger view TARGET` opens: an .mcap/.rrd path; a run or output folder (a
     path, or a name under BRIDGER_RUNS) holding a Rerun recording (its rollouts.rrd or
-    toy.rrd or grasps.rrd, else the first .rrd below it); or a dataset's MCAP."""
+    toy.rrd or grasps.rrd, else the first .rrd below it); or, for a dataset, its plotted
+    recording (dataset_view: made once into $BRIDGER_RUNS/.views/NAME.rrd, again when the
+    dataset changes), or with `raw` its episodes.mcap."""
     path = Path(target)
     if path.suffix in (".mcap", ".rrd"):
         if not path.is_file():
@@ -68,4 +71,23 @@ def view_target(target: str) -> Path:
                 return found[0]
             raise StageError(f"{folder}: no Rerun recording (.rrd) in this folder "
                              f"(evaluate with --rerun to make one)")
-    return dataset_folder(target) / MCAP_FILE
+    folder = dataset_folder(target)
+    return folder / MCAP_FILE if raw else dataset_view(folder)
+
+
+def dataset_view(folder: Path) -> Path:
+    """The dataset's plotted recording, rebuilt when older than its table or meta.json."""
+    from pipeline.data.dataset_view import write_dataset_view  # noqa: PLC0415  (rerun: on use)
+
+    out = runs_dir() / ".views" / f"{folder.name}.rrd"
+    newest = max((folder / f).stat().st_mtime_ns for f in ("steps.parquet", "meta.json", MCAP_FILE))
+    if out.is_file() and out.stat().st_mtime_ns >= newest:
+        return out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+    try:
+        write_dataset_view(folder, tmp)
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return out

@@ -1,6 +1,8 @@
 """The real DAPG files: door human demos ingested, checked by Rerun; expert policies."""
 from __future__ import annotations
 
+import json
+
 import io
 import pickletools
 import subprocess
@@ -81,12 +83,53 @@ def test_datasets_commands(door_dataset, monkeypatch):
     assert verified.exit_code == 0, verified.output
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    viewed = invoke("view", "door")
+    monkeypatch.setenv("BRIDGER_RUNS", str(folder.parent.parent / "runs-view"))
+    viewed = invoke("view", "door", "--raw")
     assert viewed.exit_code == 0 and "episodes.mcap" in viewed.output
     assert invoke("datasets", "show", "nope").exit_code == 2
     for args in (["ingest"], ["datasets"], ["datasets", "verify"], ["view"]):
         helped = invoke(*args, "--help")
         assert helped.exit_code == 0 and "Usage" in helped.output
+
+
+def test_view_plots_a_dataset_with_named_series(door_dataset, tmp_path, monkeypatch):
+    """`bridger view DATASET` writes (once) a recording a reader we did not write accepts, with
+    every episode's observation and action as named series on frame_index and dataset_time,
+    and a TextLog at each episode's start."""
+    from rerun.chunk import RrdReader
+
+    folder, _ = door_dataset
+    monkeypatch.setenv("BRIDGER_DATASETS", str(folder.parent))
+    monkeypatch.setenv("BRIDGER_RUNS", str(tmp_path / "runs"))
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    viewed = invoke("view", "door")
+    rrd = tmp_path / "runs" / ".views" / "door.rrd"
+    assert viewed.exit_code == 0 and str(rrd) in viewed.output, viewed.output
+    check = subprocess.run([RERUN, "rrd", "verify", rrd], capture_output=True, text=True, timeout=60)
+    assert check.returncode == 0, check.stdout + check.stderr
+    steps, meta = load_steps(folder), json.loads((folder / "meta.json").read_text())
+    s, t = steps.episode_bounds()[3]
+    got, names, starts = {}, {}, set()
+    for chunk in RrdReader(str(rrd)).stream().to_chunks():
+        b = chunk.to_record_batch()
+        if chunk.entity_path.startswith("/episodes/ep003/") and "Scalars:scalars" in b.schema.names:
+            got[chunk.entity_path] = (b.column("frame_index").to_pylist(), b.column("dataset_time").to_pylist(),
+                                      np.array(b.column("Scalars:scalars").to_pylist()))
+        elif chunk.entity_path == "/episodes/ep003/observation" and chunk.is_static:
+            names = b.column("SeriesLines:names").to_pylist()[0]
+        elif chunk.entity_path.endswith("/start"):
+            starts.add(chunk.entity_path)
+    frames, clock, obs = got["/episodes/ep003/observation"]
+    assert frames == list(range(t - s))
+    np.testing.assert_allclose(np.array(clock, dtype="timedelta64[ns]").astype(np.int64) / 1e9,
+                               (s + np.arange(t - s)) / meta["fps"], atol=1e-6)
+    np.testing.assert_array_equal(obs, steps.observation[s:t].astype(np.float64))
+    np.testing.assert_array_equal(got["/episodes/ep003/action"][2], steps.action[s:t].astype(np.float64))
+    assert names == meta["obs_names"] and names[-1] == "door_open"
+    assert len(starts) == steps.num_episodes
+    made = rrd.stat().st_mtime_ns
+    assert invoke("view", "door").exit_code == 0 and rrd.stat().st_mtime_ns == made   # made once
 
 
 def test_verify_catches_a_changed_table(door_dataset, tmp_path, monkeypatch):
