@@ -12,7 +12,7 @@ Entity layout, one subtree per logged episode (`{prefix}/ep{e}`, e.g. /eval/K5/s
     scene/{palm,handle,object,target}   rr.Points3D, world frame, per env step (Adroit;
                          Kitchen: gripper, microwave, kettle, light_switch, slide_cabinet)
     scene/palm_path      rr.LineStrips3D of the palm's (or gripper's) path so far
-    camera               rr.Image every `camera_every` env steps (offscreen MuJoCo render)
+    camera               rr.EncodedImage (JPEG) every `camera_every` env steps (offscreen MuJoCo render)
     result               rr.TextDocument at the episode's end
 
 Time-varying data sits on the sequence timelines `env_step` and, for chunks,
@@ -40,6 +40,7 @@ from pipeline.rollout import EpisodeResult, RolloutHook  # noqa: E402
 ENV_TIMELINE = "env_step"
 DIFFUSION_TIMELINE = "diffusion_step"
 REFINEMENT_TIMELINE = "refinement_step"
+JPEG_QUALITY = 90
 _POINT_COLOURS = {"palm": (230, 120, 30), "gripper": (230, 120, 30), "handle": (40, 160, 60),
                   "object": (40, 160, 60), "target": (200, 40, 40)}
 
@@ -165,7 +166,8 @@ class RerunRolloutHook(RolloutHook):
                 self.rec.log(f"{path}/camera_error", rr.TextDocument(f"no camera frames: {exc}"), static=True)
         cam = self.cameras[key]
         if cam is not None:
-            self.rec.log(f"{path}/camera", rr.Image(cam.frame()))
+            # JPEG: an uncompressed 240 x 320 frame is 230 KB, this about a tenth of it
+            self.rec.log(f"{path}/camera", rr.Image(cam.frame()).compress(jpeg_quality=JPEG_QUALITY))
 
     def on_end(self, key, result: EpisodeResult):
         path = self.paths[key]

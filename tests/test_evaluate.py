@@ -224,6 +224,26 @@ def test_cli_evaluates_a_tiny_run_end_to_end(workdirs):
 
 
 @pytest.mark.slow
+def test_camera_frames_are_jpeg_on_the_env_step_timeline(workdirs):
+    tiny_run(workdirs[1] / "tiny")
+    result = invoke("evaluate", "tiny", "--steps", "1", "--episodes", 1, "--seeds", "0", "--envs", 1,
+                    "--rerun", "--rerun-episodes", 1, "--camera-every", 100)
+    assert result.exit_code == 0, result.output
+    rrd = workdirs[1] / "tiny" / "eval" / "rollouts.rrd"
+    from rerun.chunk import RrdReader
+    frames = []
+    for chunk in RrdReader(str(rrd)).stream().to_chunks():
+        if chunk.entity_path == "/eval/K1/seed0/ep0/camera":
+            b = chunk.to_record_batch()
+            assert "EncodedImage:media_type" in b.schema.names, b.schema.names
+            frames += list(zip(b.column("env_step").to_pylist(), b.column("EncodedImage:blob").to_pylist()))
+    assert sorted(f[0] for f in frames) == [0, 100]
+    for _, blob in frames:
+        data = bytes(blob[0])
+        assert data[:3] == b"\xff\xd8\xff" and len(data) < 240 * 320 * 3 / 4   # a JPEG, well under raw
+
+
+@pytest.mark.slow
 def test_batched_evaluation_equals_unbatched(workdirs):
     # the SDE: each episode's noise comes from its own generator, as its source sample does
     tiny_run(workdirs[1] / "tiny", sampler="sde")
