@@ -5,6 +5,7 @@ PY     := $(VENV)/bin/python
 BRIDGER := $(VENV)/bin/bridger
 STAMP  := $(VENV)/.installed
 OUT    ?= runs/demo
+EXECUTOR ?= local
 
 export MUJOCO_GL ?= egl
 export RERUN_ANALYTICS ?= false
@@ -18,7 +19,7 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e '.[dev]'
+	$(PY) -m pip install --quiet -e '.[dev,ray]'
 	touch $(STAMP)
 
 # The main job on its embedded default (stages/demo.py), nothing downloaded: scripted-expert
@@ -27,7 +28,7 @@ $(STAMP): pyproject.toml
 # report. About 11 minutes on 2 CPU cores (two stages at a time); each stage is skipped when
 # its manifest is current.
 demo: $(STAMP)
-	$(BRIDGER) demo --out $(OUT)
+	$(BRIDGER) demo --out $(OUT) --executor $(EXECUTOR)
 
 # The 2D synthetic study's quick preset (~3 minutes).
 demo-toy: $(STAMP)
@@ -58,7 +59,7 @@ demo-door: demo
 DEMOS  ?= ../shared/data/adroit/door-v0_demos.pickle
 BUDGET ?= default
 paper-door-human: $(STAMP)
-	$(BRIDGER) demo --setting door-human --demos $(DEMOS) --budget $(BUDGET) --out runs/paper-door-human-$(BUDGET)
+	$(BRIDGER) demo --setting door-human --demos $(DEMOS) --budget $(BUDGET) --out runs/paper-door-human-$(BUDGET) --executor $(EXECUTOR)
 
 # Door, hammer, pen and relocate from DAPG expert rollouts (25 per task, the policy's own
 # action noise): BRIDGeR (CVAE power and linear, heuristic on door/hammer, Gaussian),
@@ -67,10 +68,10 @@ POLICIES ?= ../shared/data/adroit/dapg_policies
 # The paper's data-size figure: door, BRIDGeR (CVAE, heuristic), residual, DDIM on 1,250 /
 # 2,500 / 5,000 windows of the human demos, K = 80 (stages/datasize.py).
 paper-datasize: $(STAMP)
-	$(BRIDGER) datasize --demos $(DEMOS) --budget $(BUDGET) --out runs/paper-datasize-$(BUDGET)
+	$(BRIDGER) datasize --demos $(DEMOS) --budget $(BUDGET) --out runs/paper-datasize-$(BUDGET) --executor $(EXECUTOR)
 
 paper-adroit-expert: $(STAMP)
-	$(BRIDGER) demo --setting adroit-expert --policies $(POLICIES) --budget $(BUDGET) --out runs/paper-adroit-expert-$(BUDGET)
+	$(BRIDGER) demo --setting adroit-expert --policies $(POLICIES) --budget $(BUDGET) --out runs/paper-adroit-expert-$(BUDGET) --executor $(EXECUTOR)
 
 # The 6-DoF grasp study (Tables II, VI, VII): procedural objects labelled by the MuJoCo grasp
 # test -> PointNet CVAE -> BRIDGeR (CVAE, heuristic, Gaussian; Power3, Linear), DDIM and

@@ -67,6 +67,8 @@ def demo(
     steps: Optional[str] = typer.Option(None, help="K to evaluate, comma list [default: the budget's]"),
     models: Optional[str] = typer.Option(None, help="which columns, comma list of e.g. bridger-power-cvae, "
                                                     "residual-cvae, ddim [default: the setting's all]"),
+    executor: str = typer.Option("local", help="where trainings and evaluations run: local (worker processes) | "
+                                               "ray (Ray tasks; RAY_ADDRESS selects a cluster)"),
     overwrite: bool = typer.Option(False, help="redo every stage even where its manifest is current"),
 ) -> None:
     """Collect demonstrations, fit the CVAE, train BRIDGeR (CVAE, heuristic, Gaussian) and
@@ -77,7 +79,7 @@ def demo(
     cfg = stage.DemoConfig(out=out, budget=budget, setting=setting, demos=demos, policies=policies,
                            tasks=tuple(t.strip() for t in tasks.split(",") if t.strip()), sampler=sampler,
                            velocity=velocity, prediction=prediction, gamma_scale=gamma_scale, eps_scale=eps_scale,
-                           device=device, threads=threads, workers=workers, data_size=data_size,
+                           device=device, threads=threads, workers=workers, data_size=data_size, executor=executor,
                            steps=None if steps is None else _ints("--steps", steps),
                            models=None if models is None else tuple(m.strip() for m in models.split(",") if m.strip()),
                            overwrite=overwrite)
@@ -103,6 +105,7 @@ def datasize(
     device: str = typer.Option("auto", help="auto | cpu | cuda | cuda:N"),
     threads: int = typer.Option(1, help="torch CPU threads for fitting and training"),
     workers: Optional[int] = typer.Option(None, help="stages side by side [default: one per core]"),
+    executor: str = typer.Option("local", help="local | ray (RAY_ADDRESS selects a cluster)"),
     overwrite: bool = typer.Option(False, help="redo every stage even where its manifest is current"),
 ) -> None:
     """The paper's data-size figure on door: BRIDGeR (CVAE, heuristic), residual and DDIM trained
@@ -110,7 +113,7 @@ def datasize(
     from stages import datasize as stage  # noqa: PLC0415
 
     cfg = stage.DataSizeConfig(demos=demos, out=out, budget=budget, steps=steps, device=device, threads=threads,
-                               workers=workers, overwrite=overwrite,
+                               workers=workers, overwrite=overwrite, executor=executor,
                                sizes=tuple(s.strip() for s in sizes.split(",") if s.strip()))
     with _progress() as (start, bar_console):
         folder = stage.run(cfg, log=lambda line: bar_console.print(line), start=start)

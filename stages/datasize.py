@@ -53,6 +53,7 @@ class DataSizeConfig:
     device: str = "auto"
     threads: int | None = 1
     workers: int | None = None
+    executor: str = "local"                 # local | ray (stages/parallel.py)
     overwrite: bool = False
 
 
@@ -85,12 +86,12 @@ def run(cfg: DataSizeConfig, log: Log | None = None, start=None) -> Path:
         dcfg = demo_stage.DemoConfig(out=str(out.parent / f"{out.name}-{size}"), budget=cfg.budget,
                                      setting="door-human", demos=cfg.demos, data_size=size, steps=(cfg.steps,),
                                      models=MODELS, device=cfg.device, threads=cfg.threads, workers=cfg.workers,
-                                     overwrite=cfg.overwrite)
+                                     executor=cfg.executor, overwrite=cfg.overwrite)
         res = demo_stage.run(dcfg, log=log, start=start)
         folders[size] = res.folder
         stats[size] = json.loads((res.folder / "stats.json").read_text())
     inputs = {f"stats-{size}": folders[size] / "stats.json" for size in cfg.sizes}
-    config = {k: v for k, v in asdict(cfg).items() if k not in ("overwrite", "workers")}
+    config = {k: v for k, v in asdict(cfg).items() if k not in ("overwrite", "workers", "executor")}
     if not cfg.overwrite and manifest_is_current(out, "datasize", config, inputs) and (out / "report.md").is_file():
         log(f"datasize: {out} is current, skipped")
         return out

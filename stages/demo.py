@@ -32,21 +32,19 @@ from pipeline.analysis.tables import load as load_evaluations
 from pipeline.bridge.ddim import DDIMConfig
 from pipeline.bridge.policy import PolicyConfig
 from pipeline.manifest import make_manifest, manifest_is_current, write_json
-from pipeline.settings import (BARE_SOURCES, BUDGETS, COLLECT_SEED, EXPERT_FILES, EXPERT_TASKS, HEURISTIC_TASKS,
-                               SETTINGS, TASK, Budget, Model, data_windows, is_heuristic, select_models, slug,
-                               source_ref)
-from pipeline.store import datasets_dir, runs_dir
+from pipeline.settings import (BARE_SOURCES, BUDGETS, EXPERT_TASKS, HEURISTIC_TASKS, SETTINGS, TASK, Budget, Model,
+                               data_windows, is_heuristic, select_models, slug, source_ref)
+from pipeline.store import runs_dir
+from pipeline.store import device as resolve_device
 from pipeline.store import threads as torch_threads
 from stages import evaluate as evaluate_stage
 from stages import fit_source as fit_stage
-from stages import ingest as ingest_stage
 from stages import report as report_stage
 from stages import train as train_stage
 from stages.common import StageError, atomic_dir
 from stages import jobs
-from stages.parallel import Job, default_workers, run_jobs
-
-REPO = Path(__file__).resolve().parent.parent
+from stages.demo_data import collect_scripted, expert_policy, ingest_expert, ingest_human
+from stages.parallel import EXECUTORS, Job, default_workers, run_jobs
 
 # (description, total) -> set_done(n): how a stage shows progress
 Start = Callable[[str, "int | None"], Callable[[int], None]]
@@ -77,6 +75,9 @@ class DemoConfig:
     # data, spread evenly over it: small | medium | large (settings.DATA_SIZES) or a number;
     # None: all of them. Runs get the size in their names; the dataset is shared.
     data_size: str | None = None
+    # where the independent stages run: "local" (worker processes on this machine) or "ray"
+    # (Ray tasks; RAY_ADDRESS names a cluster, stages/parallel.py); no number depends on it
+    executor: str = "local"
     steps: tuple[int, ...] | None = None    # K evaluated [default: the budget's]
     models: tuple[str, ...] | None = None   # which of the setting's columns (Model.key) [default: all]
     overwrite: bool = False
@@ -147,106 +148,6 @@ def out_folder(cfg: DemoConfig) -> Path:
                          + ("" if cfg.data_size is None else f"-{cfg.data_size}"))
 
 
-# ---- 1. demonstrations ---------------------------------------------------------------------------
-def collect_scripted(name: str, b: Budget, overwrite: bool, log: Log, start: Start) -> tuple[Path, bool]:
-    """The scripted expert's successful episodes as dataset `name`; (folder, skipped)."""
-    from pipeline.data.collect import collect_successful  # noqa: PLC0415
-    from pipeline.data.dataset import build_meta, write_dataset  # noqa: PLC0415
-    from pipeline.data.steps import Steps  # noqa: PLC0415
-    from pipeline.envs.names import dimension_names  # noqa: PLC0415
-    from pipeline.envs.registry import get_task  # noqa: PLC0415
-    from pipeline.sources.scripted import ScriptedDoorExpert  # noqa: PLC0415
-
-    final = datasets_dir() / name
-    config = {"task": TASK, "expert": "scripted-door", "demos": b.demos, "first_seed": COLLECT_SEED,
-              "max_tries": b.max_tries_factor * b.demos, "action_noise": 0.0, "record": "successful episodes"}
-    inputs = {Path(f).name: REPO / f for f in EXPERT_FILES}
-    if not overwrite and manifest_is_current(final, "collect-scripted", config, inputs):
-        log(f"collect: {final} is current, skipped")
-        return final, True
-    t0 = time.perf_counter()
-    task = get_task(TASK)
-    kept, tried = collect_successful(task, ScriptedDoorExpert(seed=0).policy(), b.demos, COLLECT_SEED,
-                                     config["max_tries"], start("collecting demos", b.demos))
-    if len(kept) < b.demos:
-        raise StageError(f"collect: the scripted expert opened the door in only {len(kept)} of {tried} "
-                         f"episodes; {b.demos} demonstrations were asked for")
-    steps = Steps.from_episodes(kept, task.fps, where=f"scripted expert on {task.env_id}")
-    prov = {"source": "rollout", "policy": "scripted-door (pipeline/sources/scripted.py)", "task": TASK,
-            "env_id": task.env_id, "first_seed": COLLECT_SEED, "episodes_tried": tried,
-            "episodes_kept": len(kept), "kept": "successful episodes only", "action_noise": 0.0,
-            "license": "generated here by the project's scripted expert"}
-    obs_names, action_names = dimension_names(TASK)
-    meta = build_meta(steps, name, task.fps, prov, env_id=task.env_id, task=TASK, success_labels=True,
-                      obs_names=list(obs_names), action_names=list(action_names))
-    with atomic_dir(final, overwrite=True) as tmp:
-        write_dataset(tmp, steps, meta)
-        write_json(tmp / "manifest.json", make_manifest(
-            "collect-scripted", config, inputs=inputs, wall_s=time.perf_counter() - t0,
-            figures={"episodes_tried": tried, "episodes_kept": len(kept), "expert_success": len(kept) / tried,
-                     "num_steps": len(steps)}))
-    log(f"collect: {len(kept)} successful of {tried} expert episodes -> {final} "
-        f"({time.perf_counter() - t0:.0f} s)")
-    return final, False
-
-
-def ingest_human(name: str, demos: str | None, overwrite: bool, log: Log, start: Start) -> tuple[Path, bool]:
-    if not demos:
-        raise StageError("--demos: the door-human setting needs the DAPG demonstrations pickle "
-                         "(e.g. ../shared/data/adroit/door-v0_demos.pickle)")
-    path = Path(demos)
-    if not path.is_file():
-        raise StageError(f"--demos {demos}: no such file")
-    cfg = ingest_stage.IngestConfig(source=f"dapg:{path}", name=name, task=TASK)
-    return _ingest(cfg, {"source": path.resolve()}, str(path), overwrite, log, start)
-
-
-def _ingest(cfg: "ingest_stage.IngestConfig", inputs: dict, what: str, overwrite: bool, log: Log,
-            start: Start) -> tuple[Path, bool]:
-    """stages.ingest of `cfg` (always replacing), skipped when its manifest is current."""
-    final = datasets_dir() / cfg.name
-    for variant in (cfg, replace(cfg, overwrite=True)):
-        if not overwrite and manifest_is_current(final, "ingest", asdict(variant), inputs):
-            log(f"ingest: {final} is current, skipped")
-            return final, True
-    t0 = time.perf_counter()
-    folder = ingest_stage.run(replace(cfg, overwrite=True), progress=lambda d, t: _counter(start(d, t)))
-    log(f"ingest: {what} -> {folder} ({time.perf_counter() - t0:.0f} s)")
-    return folder, False
-
-
-def expert_policy(policies: str | None, task: str) -> Path:
-    """The DAPG expert pickle of `task` in folder `policies` (door-v0.pickle for adroit-door)."""
-    if not policies:
-        raise StageError("--policies: the adroit-expert setting needs the folder of the DAPG expert policies "
-                         "(e.g. ../shared/data/adroit/dapg_policies)")
-    folder = Path(policies)
-    if not folder.is_dir():
-        raise StageError(f"--policies {policies}: no such folder")
-    path = folder / f"{task.removeprefix('adroit-')}-v0.pickle"
-    if not path.is_file():
-        raise StageError(f"--policies {policies}: {path.name} (the {task} expert) is missing")
-    return path
-
-
-def ingest_expert(name: str, task: str, policy: Path, b: Budget, overwrite: bool, log: Log,
-                  start: Start) -> tuple[Path, bool]:
-    """`demos` rollouts of the DAPG expert (with its own exp(log_std) action noise) as dataset `name`."""
-    cfg = ingest_stage.IngestConfig(source=f"rollout:{task}", name=name, task=task, policy=f"dapg:{policy}",
-                                    episodes=b.demos, seed=COLLECT_SEED)
-    return _ingest(cfg, {"policy": policy.resolve()}, f"{b.demos} rollouts of {policy.name}", overwrite, log,
-                   start)
-
-
-def _counter(set_done: Callable[[int], None]) -> Callable[[int], None]:
-    done = [0]
-
-    def advance(n: int) -> None:
-        done[0] += n
-        set_done(done[0])
-    return advance
-
-
 # ---- 2. the CVAE ---------------------------------------------------------------------------------
 def fit_cvae(dataset: str, name: str, b: Budget, device: str, threads: int | None, overwrite: bool, log: Log,
              start: Start, windows: int | None = None) -> tuple[Path, bool, dict]:
@@ -304,6 +205,9 @@ def run(cfg: DemoConfig, log: Log | None = None, start: Start | None = None) -> 
         raise StageError(f"--workers {workers}: must be at least 1")
     tasks = tasks_of(cfg)
     windows = windows_of(cfg)
+    if cfg.executor not in EXECUTORS:
+        raise StageError(f"--executor {cfg.executor!r}: expected one of {', '.join(EXECUTORS)}")
+    gpus = 1.0 if cfg.executor == "ray" and resolve_device(cfg.device).type == "cuda" else 0.0
     for task in tasks:
         models_of(cfg, task)
     if cfg.setting == "adroit-expert":
@@ -340,10 +244,11 @@ def run(cfg: DemoConfig, log: Log | None = None, start: Start | None = None) -> 
                 log(f"train: {runs[m]} is current, skipped")
                 skipped[label], walls[label] = True, 0.0
             else:
-                todo.append(Job(label, jobs.train_job, (tcfg,)))
-        for label, res in run_jobs(todo, workers, jobs.combined(start, f"training ({workers} at a time)",
+                todo.append(Job(label, jobs.train_job, (tcfg,), gpus=gpus))
+        where = "on Ray" if cfg.executor == "ray" else f"{workers} at a time"
+        for label, res in run_jobs(todo, workers, jobs.combined(start, f"training ({where})",
                                                             {j.label: j.args[0].steps for j in todo}),
-                                   threads=cfg.threads or 1).items():
+                                   threads=cfg.threads or 1, executor=cfg.executor).items():
             skipped[label], walls[label] = False, res["wall_s"]
             log(f"train: {res['folder']} ({res['steps']} steps, final loss {res['loss']:.4f}, {res['wall_s']:.0f} s)")
         for m, folder in runs.items():
@@ -359,7 +264,7 @@ def run(cfg: DemoConfig, log: Log | None = None, start: Start | None = None) -> 
             ecfgs[f"evaluate {name}"] = evaluate_stage.EvalConfig(
                 target=ref, task=task, dataset=dataset.name, out=name, obs_horizon=b.obs_horizon,
                 pred_horizon=b.pred_horizon, action_horizon=b.action_horizon, **common)
-        evals += jobs.evaluate_all(ecfgs, workers, skipped, walls, log, start)
+        evals += jobs.evaluate_all(ecfgs, workers, skipped, walls, log, start, cfg.executor)
     rerun_k = max([k for k in b.steps if k <= 5] or [min(b.steps)])
     first = runs_all[tasks[0]]
     rerun_run = first[next((m for m in first if m.method == "bridger"), next(iter(first)))]
@@ -372,7 +277,8 @@ def run(cfg: DemoConfig, log: Log | None = None, start: Start | None = None) -> 
     inputs = {f"eval{i}": f / "episodes.parquet" for i, f in enumerate(evals)}
     config = {**asdict(cfg), "budget_values": asdict(b), "out": str(out)}
     config.pop("overwrite")
-    config.pop("workers")          # how many stages ran at once changes no result
+    config.pop("workers")          # how many stages ran at once, and where, changes no result
+    config.pop("executor")
     result = DemoResult(out, out / "report.md", out / "report" / "table.md", out / "report" / "success_vs_steps.png",
                         rerun_folder / "rollouts.rrd", skipped)
     if not cfg.overwrite and manifest_is_current(out, "demo", config, inputs) and result.report.is_file():

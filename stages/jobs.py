@@ -35,12 +35,13 @@ def evaluate_job(ecfg: evaluate_stage.EvalConfig, progress) -> dict:
 
 
 def evaluate_all(ecfgs: dict[str, evaluate_stage.EvalConfig], workers: int, skipped: dict, walls: dict, log: Log,
-                 start: Start) -> list[Path]:
+                 start: Start, executor: str = "local") -> list[Path]:
     """Run stages.evaluate for each config (each skipped by the stage itself when its manifest
     is current), `workers` at a time; the folders in the order given."""
     before = {label: _created(ecfg) for label, ecfg in ecfgs.items()}
     jobs = [Job(label, evaluate_job, (ecfg,)) for label, ecfg in ecfgs.items()]
-    results = run_jobs(jobs, workers, combined(start, f"evaluating ({workers} at a time)", None))
+    where = "on Ray" if executor == "ray" else f"{workers} at a time"
+    results = run_jobs(jobs, workers, combined(start, f"evaluating ({where})", None), executor=executor)
     folders = []
     for label in ecfgs:
         folder = Path(results[label]["folder"])
@@ -58,11 +59,11 @@ def combined(start: Start, description: str, totals: dict[str, int] | None):
     done: dict[str, int] = {}
     set_done = None
 
-    def report(label: str, n: int, total: int) -> None:
+    def report(label: str, n: int | None, total: int | None) -> None:
         nonlocal set_done
         if set_done is None:
             set_done = start(description, sum(totals.values()) if totals else None)
-        done[label] = n
+        done[label] = (totals or {}).get(label, 1) if n is None else n     # None: the job finished
         set_done(sum(done.values()))
     return report
 

@@ -10,6 +10,14 @@ in the parent. Results come back keyed by label, whatever order the jobs finish 
 exception in a job (a StageError, say) is raised in the parent once the running jobs are
 done. Every job is a function of its arguments (seeded, one thread), so its result does not
 depend on how many workers ran or in which order.
+
+`executor="ray"` runs the same jobs as Ray tasks instead (the optional extra
+`pip install -e '.[ray]'`): each declares `threads` CPUs and, where `Job.gpus` says so, a GPU;
+`RAY_ADDRESS` names an existing cluster, else Ray starts locally on this machine's cores.
+Jobs read and write only their configs' folders, so on a cluster BRIDGER_RUNS and
+BRIDGER_DATASETS must be one shared filesystem path for every node (they are passed to the
+tasks with MUJOCO_GL and RERUN_ANALYTICS), and every node needs this project installed.
+Progress is reported per finished job.
 """
 from __future__ import annotations
 
@@ -21,7 +29,11 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from typing import Callable
 
-Progress = Callable[[str, int, int], None]   # (label, done, total)
+Progress = Callable[[str, "int | None", "int | None"], None]   # (label, done, total); None, None: finished
+
+
+EXECUTORS = ("local", "ray")
+PASSED_ENV = ("BRIDGER_RUNS", "BRIDGER_DATASETS", "MUJOCO_GL", "RERUN_ANALYTICS")
 
 
 @dataclass
@@ -29,6 +41,7 @@ class Job:
     label: str
     fn: Callable
     args: tuple
+    gpus: float = 0.0          # Ray: GPUs the job needs (a CUDA training: 1)
 
 
 def default_workers(threads_per_job: int = 1) -> int:
@@ -53,9 +66,15 @@ def _call(fn: Callable, args: tuple, label: str, reports) -> object:
     return fn(*args, progress=report)
 
 
-def run_jobs(jobs: list[Job], workers: int, progress: Progress | None = None, threads: int = 1) -> dict:
-    """Run `jobs`, `workers` at a time (inline when workers <= 1 or there is one job)."""
+def run_jobs(jobs: list[Job], workers: int, progress: Progress | None = None, threads: int = 1,
+             executor: str = "local") -> dict:
+    """Run `jobs`, `workers` at a time (inline when workers <= 1 or there is one job); with
+    executor "ray", as Ray tasks (as many at a time as the cluster's resources allow)."""
     report = progress or (lambda _label, _done, _total: None)
+    if executor not in EXECUTORS:
+        raise ValueError(f"executor {executor!r}: expected one of {', '.join(EXECUTORS)}")
+    if executor == "ray":
+        return _run_ray(jobs, report, threads) if jobs else {}
     if workers <= 1 or len(jobs) <= 1:
         return {job.label: job.fn(*job.args, progress=lambda d, t, _l=job.label: report(_l, d, t)) for job in jobs}
     ctx = multiprocessing.get_context("spawn")
@@ -90,3 +109,49 @@ def _drain(reports, report: Progress) -> None:
         except queue_mod.Empty:
             return
         report(label, done, total)
+
+
+def _ray_call(fn: Callable, args: tuple, threads: int) -> object:
+    _init(threads)
+    return fn(*args, progress=lambda _done, _total: None)
+
+
+def ray_init():
+    """The ray module, connected: to RAY_ADDRESS when set, else to a local instance on this
+    machine's cores (started once per process)."""
+    try:
+        import ray  # noqa: PLC0415
+    except ImportError:
+        from pipeline.errors import UserError  # noqa: PLC0415
+        raise UserError("--executor ray: Ray is not installed (pip install -e '.[ray]')") from None
+    if not ray.is_initialized():
+        address = os.environ.get("RAY_ADDRESS")
+        ray.init(address=address or None, num_cpus=None if address else (os.cpu_count() or 1),
+                 include_dashboard=False, log_to_driver=False, configure_logging=False)
+    return ray
+
+
+def _run_ray(jobs: list[Job], report: Progress, threads: int) -> dict:
+    ray = ray_init()
+    env = {k: os.environ[k] for k in PASSED_ENV if k in os.environ}
+    task = ray.remote(_ray_call)
+    refs = {task.options(num_cpus=threads, num_gpus=job.gpus, max_retries=0, runtime_env={"env_vars": env},
+                         name=job.label).remote(job.fn, job.args, threads): job for job in jobs}
+    results, pending, error = {}, list(refs), None
+    while pending:
+        done, pending = ray.wait(pending, num_returns=1, timeout=0.5)
+        for ref in done:
+            job = refs[ref]
+            try:
+                results[job.label] = ray.get(ref)
+            except ray.exceptions.RayTaskError as exc:        # the job's own exception, re-raised here
+                error = error or exc.as_instanceof_cause()
+                for other in pending:
+                    ray.cancel(other)
+                pending = []
+            else:
+                report(job.label, None, None)       # finished (Ray tasks report only that)
+    if error is not None:
+        cause = getattr(error, "cause", None)
+        raise cause if isinstance(cause, BaseException) else error
+    return results

@@ -176,6 +176,53 @@ def test_tiny_demo_gives_the_same_numbers_one_or_two_at_a_time(tmp_path, monkeyp
     assert stats[1]["cells"] == stats[2]["cells"] and stats[1]["headline"] == stats[2]["headline"]
 
 
+def _episodes(runs: Path) -> dict[str, list]:
+    """Every evaluation's episodes (run name -> rows without timings), to compare runs exactly."""
+    out = {}
+    for f in sorted(runs.rglob("episodes.parquet")):
+        df = pl.read_parquet(f).drop("time_per_chunk_ms")
+        out[str(f.relative_to(runs))] = df.rows()
+    return out
+
+
+@pytest.mark.slow
+def test_tiny_demo_on_ray_equals_local_and_then_skips(tmp_path, monkeypatch):
+    """`--executor ray` (a local Ray with 2 CPUs) runs the trainings and evaluations as Ray
+    tasks: every episode equals the local executor's, the report's numbers too, and a second
+    Ray run skips every stage (the manifests are the truth, whichever executor wrote them)."""
+    pytest.importorskip("ray", reason="the optional extra .[ray] (make install installs it)")
+    import ray
+    from stages.parallel import ray_init
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    runs, stats = {}, {}
+    for executor in ("local", "ray"):
+        root = tmp_path / executor
+        monkeypatch.setenv("BRIDGER_RUNS", str(root / "runs"))
+        monkeypatch.setenv("BRIDGER_DATASETS", str(root / "datasets"))
+        if executor == "ray":
+            ray_init()          # started here with this test's environment; the tasks get it too
+        try:
+            res = CliRunner().invoke(load_commands(), ["demo", "--budget", "tiny", "--executor", executor,
+                                                       "--out", str(root / "demo")])
+            assert res.exit_code == 0, res.output
+            if executor == "ray":
+                again = CliRunner().invoke(load_commands(), ["demo", "--budget", "tiny", "--executor", "ray",
+                                                             "--out", str(root / "demo")])
+                assert again.exit_code == 0 and "- all of them" in again.output, again.output
+        finally:
+            if executor == "ray":
+                ray.shutdown()
+        runs[executor] = _episodes(root / "runs")
+        stats[executor] = json.loads((root / "demo" / "stats.json").read_text())
+    assert runs["local"] and runs["local"] == runs["ray"]
+    assert stats["local"]["cells"] == stats["ray"]["cells"] and stats["local"]["headline"] == stats["ray"]["headline"]
+
+
+def test_unknown_executor_exits_2(workdirs):
+    res = CliRunner().invoke(load_commands(), ["demo", "--budget", "tiny", "--executor", "slurm"])
+    assert res.exit_code == 2 and "--executor" in res.output, res.output
+
+
 @pytest.mark.slow
 def test_datasize_trains_on_the_asked_windows_and_reports_beside_the_paper(shared_data, workdirs):
     """`bridger datasize`: each size is a door-human demo run whose CVAE and models trained on
