@@ -18,27 +18,15 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
 
-from pipeline.analysis.tables import column_label
+from pipeline.analysis.datasize_report import COLUMNS, PAPER_DOOR_K80, plot, report
 from pipeline.manifest import make_manifest, manifest_is_current, write_json
 from pipeline.settings import DATA_SIZES
 from pipeline.store import runs_dir
 from stages import demo as demo_stage
 from stages.common import StageError, atomic_dir
 
-# (method, source kind) of the figure's lines, as Model.key
+# the figure's lines, as Model.key (their (method, source kind) columns: datasize_report.COLUMNS)
 MODELS = ("bridger-power-cvae", "bridger-power-heuristic", "residual-cvae", "ddim")
-COLUMNS = (("bridger", "cvae"), ("bridger", "heuristic"), ("residual", "cvae"), ("ddim", "gaussian"))
-
-# The paper's door success at k = 80 (mean ± std over 3 seeds) for each data size, from its
-# appendix Tables (table:full_d4rl_franka_{small,medium,large}_main, Door block, k = 80 row).
-PAPER_DOOR_K80 = {
-    "small": {("bridger", "cvae"): (0.14, 0.14), ("bridger", "heuristic"): (0.00, 0.00),
-              ("residual", "cvae"): (0.00, 0.00), ("ddim", "gaussian"): (0.00, 0.00)},
-    "medium": {("bridger", "cvae"): (0.18, 0.13), ("bridger", "heuristic"): (0.08, 0.06),
-               ("residual", "cvae"): (0.16, 0.11), ("ddim", "gaussian"): (0.00, 0.00)},
-    "large": {("bridger", "cvae"): (0.50, 0.14), ("bridger", "heuristic"): (0.63, 0.08),
-              ("residual", "cvae"): (0.04, 0.06), ("ddim", "gaussian"): (0.05, 0.02)},
-}
 
 Log = Callable[[str], None]
 
@@ -107,63 +95,9 @@ def run(cfg: DataSizeConfig, log: Log | None = None, start=None) -> Path:
                          "paper_mean": paper[0] if paper else None, "paper_std": paper[1] if paper else None})
     with atomic_dir(out, overwrite=True) as tmp:
         write_json(tmp / "datasize.json", {"K": cfg.steps, "rows": rows, "runs": {s: str(f) for s, f in folders.items()}})
-        _plot(rows, cfg, tmp / "datasize.png")
-        (tmp / "report.md").write_text(_report(rows, cfg, folders))
+        plot(rows, cfg.sizes, cfg.steps, tmp / "datasize.png")
+        (tmp / "report.md").write_text(report(rows, cfg.sizes, cfg.steps, cfg.budget, folders))
         write_json(tmp / "manifest.json", make_manifest("datasize", config, inputs=inputs,
                                                         wall_s=time.perf_counter() - t0))
     log(f"datasize: {out / 'report.md'}")
     return out
-
-
-def _fmt(mean, std) -> str:
-    return "-" if mean is None else f"{mean:.2f} ± {std:.2f}"
-
-
-def _report(rows: list[dict], cfg: DataSizeConfig, folders: dict) -> str:
-    sizes = list(cfg.sizes)
-    head = "| column | " + " | ".join(f"{s} ({DATA_SIZES[s]:,} windows)" for s in sizes) + " |"
-    lines = [f"# Success against training data size: door, K = {cfg.steps} ({cfg.budget} budget)", "",
-             "Mean ± std over evaluation seeds of the per-seed success rate; the paper's number (its "
-             "appendix tables, 3 seeds × 100 episodes) in parentheses.", "", head,
-             "|---|" + "---|" * len(sizes)]
-    for col in COLUMNS:
-        cells = []
-        for s in sizes:
-            r = next(r for r in rows if (r["method"], r["source"], r["size"]) == (*col, s))
-            paper = "" if r["paper_mean"] is None else f" (paper {_fmt(r['paper_mean'], r['paper_std'])})"
-            n = "" if r["successes"] is None else f" [{r['successes']}/{r['episodes']}]"
-            cells.append(_fmt(r["mean"], r["std"]) + n + paper)
-        label = column_label((col[0], col[1], "power3" if col[0] == "bridger" else ""))
-        lines.append(f"| {label} | " + " | ".join(cells) + " |")
-    lines += ["", "![success against data size](datasize.png)", "",
-              "Each size's full report (every cell, standard errors, how the numbers were made): "
-              + ", ".join(f"[{s}]({folders[s]}/report.md)" for s in sizes) + "."]
-    return "\n".join(lines) + "\n"
-
-
-def _plot(rows: list[dict], cfg: DataSizeConfig, path: Path) -> None:
-    import matplotlib  # noqa: PLC0415
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt  # noqa: PLC0415
-
-    fig, ax = plt.subplots(figsize=(5.6, 3.8))
-    for i, col in enumerate(COLUMNS):
-        mine = [r for r in rows if (r["method"], r["source"]) == col]
-        label = column_label((col[0], col[1], "power3" if col[0] == "bridger" else ""))
-        xs = [r["windows"] for r in mine if r["mean"] is not None]
-        ys = [r["mean"] for r in mine if r["mean"] is not None]
-        es = [r["std"] for r in mine if r["mean"] is not None]
-        ax.errorbar(xs, ys, yerr=es, marker="o", capsize=3, color=f"C{i}", label=label)
-        px = [r["windows"] for r in mine if r["paper_mean"] is not None]
-        py = [r["paper_mean"] for r in mine if r["paper_mean"] is not None]
-        ax.plot(px, py, ls="--", marker="x", color=f"C{i}", alpha=0.6)
-    ax.set_xscale("log", base=2)
-    ax.set_xticks([DATA_SIZES[s] for s in cfg.sizes], [f"{s}\n{DATA_SIZES[s]:,}" for s in cfg.sizes])
-    ax.set_ylim(-0.02, 1.02)
-    ax.set_xlabel("training windows")
-    ax.set_ylabel(f"success at K = {cfg.steps}")
-    ax.set_title("door: ours (solid) and the paper's (dashed)")
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)

@@ -65,23 +65,15 @@ def run(cfg: ExportConfig) -> Path:
         raise StageError(str(exc)) from exc
     out = Path(cfg.out).expanduser()
     _check_out(out, cfg.overwrite)
-    task_text = cfg.task_text or meta.get("task") or meta.get("env_id") or meta["name"]
     inputs = {TABLE_FILE: folder / TABLE_FILE, META_FILE: folder / META_FILE,
               MCAP_FILE: folder / MCAP_FILE}
     with output_lock(out):
         _check_out(out, cfg.overwrite)
         try:
             with atomic_dir(out, overwrite=cfg.overwrite) as tmp:
-                spec = LeRobotExport(
-                    fps=meta["fps"], task=task_text, obs_names=meta.get("obs_names"),
-                    action_names=meta.get("action_names"),
-                    success_labels=bool(meta.get("success_labels", True)),
-                    robot_type=cfg.robot_type, data_files_size_in_mb=cfg.data_files_size_in_mb,
-                    sidecar={"name": meta["name"], "env_id": meta.get("env_id"),
-                             "task": meta.get("task"), "seeds": steps.seeds,
-                             "success_labels": bool(meta.get("success_labels", True)),
-                             "provenance": meta.get("provenance"),
-                             "source_sha256": {k: sha256_file(p) for k, p in inputs.items()}})
+                spec = LeRobotExport.of_dataset(meta, steps.seeds, cfg.task_text, cfg.robot_type,
+                                                cfg.data_files_size_in_mb,
+                                                {k: sha256_file(p) for k, p in inputs.items()})
                 write_lerobot(tmp, steps, spec)
                 _add_manifest(tmp, cfg, inputs, meta, t0)
         except DataError as exc:

@@ -28,14 +28,6 @@ from pipeline.store import check_name, datasets_dir, output_lock
 from pipeline.manifest import make_manifest, sha256_file, write_json
 
 INGEST_KINDS = ("dapg", "minari", "d4rl", "lerobot", "rollout")
-LICENSES = {
-    "dapg": "hand_dapg demonstrations, Apache-2.0 (github.com/aravindr93/hand_dapg)",
-    "minari": "see the Minari dataset card (D4RL datasets: CC BY 4.0)",
-    "d4rl": "D4RL datasets: CC BY 4.0 (github.com/Farama-Foundation/D4RL)",
-    "lerobot": "see the LeRobot dataset's card (its README.md on the Hugging Face Hub)",
-    "rollout": "generated here by rolling out the policy; the policy's license applies "
-               "(hand_dapg policies: Apache-2.0)",
-}
 
 
 @dataclass
@@ -163,7 +155,7 @@ def _build(cfg: IngestConfig, progress) -> tuple[Steps, dict]:
     steps = Steps.from_episodes(data.episodes, fps, where=where)
     if task:
         _check_dims(steps, task, where)
-    prov["license"] = cfg.license or data.info.get("license") or LICENSES[kind]
+    prov["license"] = cfg.license or data.info.get("license") or readers.LICENSES[kind]
     names = dimension_names(task.name) if task else None      # the env's joint and actuator names
     success_labels = data.info["success_labels"] if "success_labels" in data.info else \
         (kind == "rollout" or bool(steps.success.any()))

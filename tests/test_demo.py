@@ -228,7 +228,7 @@ def test_datasize_trains_on_the_asked_windows_and_reports_beside_the_paper(share
     """`bridger datasize`: each size is a door-human demo run whose CVAE and models trained on
     exactly that many windows; the report has our cell (from that run's stats.json) and the
     paper's number for every column."""
-    from stages.datasize import PAPER_DOOR_K80
+    from pipeline.analysis.datasize_report import PAPER_DOOR_K80
     _, runs = workdirs
     out = runs / "ds"
     res = CliRunner().invoke(load_commands(), ["datasize", "--demos", str(shared_data / "adroit" / "door-v0_demos.pickle"),

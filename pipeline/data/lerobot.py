@@ -210,6 +210,20 @@ class LeRobotExport:
     chunks_size: int = DEFAULT_CHUNK_SIZE
     data_files_size_in_mb: float = DEFAULT_DATA_FILE_SIZE_IN_MB
 
+    @classmethod
+    def of_dataset(cls, meta: dict, seeds: list, task_text: str | None = None, robot_type: str | None = None,
+                   data_files_size_in_mb: float = DEFAULT_DATA_FILE_SIZE_IN_MB,
+                   source_sha256: dict | None = None) -> "LeRobotExport":
+        """The export of a dataset with this meta.json and these reset seeds; what LeRobot has no
+        field for (env id, our task name, seeds, provenance) goes to meta/bridger.json."""
+        labels = bool(meta.get("success_labels", True))
+        return cls(fps=meta["fps"], task=task_text or meta.get("task") or meta.get("env_id") or meta["name"],
+                   obs_names=meta.get("obs_names"), action_names=meta.get("action_names"), success_labels=labels,
+                   robot_type=robot_type, data_files_size_in_mb=data_files_size_in_mb,
+                   sidecar={"name": meta["name"], "env_id": meta.get("env_id"), "task": meta.get("task"),
+                            "seeds": seeds, "success_labels": labels, "provenance": meta.get("provenance"),
+                            "source_sha256": source_sha256 or {}})
+
 
 def lerobot_fps(fps: float, where: str) -> int:
     """LeRobot's fps is an integer (info.json `fps`, Rerun reads it as usize)."""

@@ -30,6 +30,17 @@ class SourceData:
     info: dict = field(default_factory=dict)
 
 
+# The license note a dataset records for each kind of source (meta.json provenance.license)
+LICENSES = {
+    "dapg": "hand_dapg demonstrations, Apache-2.0 (github.com/aravindr93/hand_dapg)",
+    "minari": "see the Minari dataset card (D4RL datasets: CC BY 4.0)",
+    "d4rl": "D4RL datasets: CC BY 4.0 (github.com/Farama-Foundation/D4RL)",
+    "lerobot": "see the LeRobot dataset's card (its README.md on the Hugging Face Hub)",
+    "rollout": "generated here by rolling out the policy; the policy's license applies "
+               "(hand_dapg policies: Apache-2.0)",
+}
+
+
 # --- DAPG demonstration pickles -------------------------------------------------------
 
 def read_dapg_demos(path: str | Path) -> SourceData:
