@@ -51,6 +51,22 @@ PAPER_DOOR_LARGE: dict[tuple[str, str, str], dict[int, tuple[float, float]]] = {
 }
 PAPER_TASK = "adroit-door"
 
+# The paper's Franka Kitchen (D4RL kitchen-mixed, Large = 64k sequences) numbers: sub-tasks
+# completed of the four, mean ± std over 3 seeds. Same tables as PAPER_DOOR_LARGE.
+PAPER_KITCHEN_LARGE: dict[tuple[str, str, str], dict[int, tuple[float, float]]] = {
+    ("bridger", "cvae", "power3"): {0: (1.53, 0.09), 5: (1.96, 0.03), 10: (2.13, 0.01), 20: (2.09, 0.04),
+                                    40: (2.13, 0.06), 80: (2.16, 0.03)},
+    ("bridger", "gaussian", "power3"): {0: (0.00, 0.00), 5: (1.18, 0.02), 10: (1.28, 0.24), 20: (1.54, 0.03),
+                                        40: (1.67, 0.01), 80: (1.70, 0.05)},
+    ("bridger", "cvae", "linear"): {0: (1.53, 0.09), 5: (2.03, 0.11), 10: (2.10, 0.01), 20: (2.11, 0.05),
+                                    40: (2.08, 0.06), 80: (2.06, 0.06)},
+    ("bridger", "gaussian", "linear"): {0: (0.00, 0.00), 5: (1.12, 0.09), 10: (1.55, 0.09), 20: (1.70, 0.04),
+                                        40: (1.79, 0.04), 80: (1.79, 0.01)},
+    ("residual", "cvae", ""): {k: (1.55, 0.10) for k in (5, 10, 20, 40, 80)} | {0: (1.53, 0.09)},
+    ("ddim", "gaussian", ""): {0: (0.00, 0.00), 5: (1.84, 0.06), 10: (1.91, 0.01), 20: (1.93, 0.07),
+                               40: (1.99, 0.04), 80: (1.92, 0.02)},
+}
+
 _METHOD_ORDER = {"bridger": 0, "residual": 1, "ddim": 2, "source": 3}
 _SOURCE_ORDER = {"cvae": 0, "heuristic": 1, "gaussian": 2}
 _METHOD_LABEL = {"bridger": "BRIDGeR", "residual": "Residual", "ddim": "DDIM", "source": "Source"}
@@ -142,12 +158,16 @@ def _fmt(mean: float, std: float | None) -> str:
     return f"{mean:.2f} ± {0.0 if std is None or np.isnan(std) else std:.2f}"
 
 
-def _paper_setting(df: pl.DataFrame, task: str) -> bool:
-    """The paper's setting: adroit-door, and a model trained on human demonstrations."""
+def paper_numbers(df: pl.DataFrame, task: str) -> dict | None:
+    """The paper's numbers to show beside ours: door when the models trained on human
+    demonstrations (the paper's data), Kitchen always (its data, kitchen-mixed, is D4RL's;
+    ours may be the scripted expert's, which the report's data line says)."""
+    if task == "kitchen":
+        return PAPER_KITCHEN_LARGE
     if task != PAPER_TASK:
-        return False
+        return None
     kinds = df.filter((pl.col("task") == task) & (pl.col("method") != "source"))["data_kind"].unique().to_list()
-    return "human" in kinds
+    return PAPER_DOOR_LARGE if "human" in kinds else None
 
 
 def markdown(df: pl.DataFrame, c: pl.DataFrame) -> str:
@@ -157,7 +177,7 @@ def markdown(df: pl.DataFrame, c: pl.DataFrame) -> str:
     tasks = sorted(c["task"].unique().to_list(), key=_task_order)
     for task in tasks:
         columns, ks, grid = task_grid(c, task)
-        paper = _paper_setting(df, task)
+        paper = paper_numbers(df, task)
         metric = c.filter(pl.col("task") == task)["metric"][0]
         lines += [f"## {task}" + (" (sub-tasks)" if metric == "subtasks" else " (success rate)"), ""]
         if paper:
@@ -170,7 +190,7 @@ def markdown(df: pl.DataFrame, c: pl.DataFrame) -> str:
             for col in columns:
                 cell = grid.get((col, k))
                 text = _fmt(cell[0], cell[1]) if cell else "-"
-                ref = PAPER_DOOR_LARGE.get(col, {}).get(k) if paper else None
+                ref = paper.get(col, {}).get(k) if paper else None
                 if ref is not None:
                     text += f" (paper {_fmt(*ref)})"
                 row.append(text)
@@ -197,7 +217,7 @@ def plot(df: pl.DataFrame, c: pl.DataFrame, path: Path) -> Path:
     fig, axes = plt.subplots(1, len(tasks), figsize=(5.2 * len(tasks), 3.8), squeeze=False)
     for ax, task in zip(axes[0], tasks):
         columns, ks, grid = task_grid(c, task)
-        paper = _paper_setting(df, task)
+        paper = paper_numbers(df, task)
         ticks = set(ks)
         for i, col in enumerate(columns):
             pts = sorted((k, v) for (cc, k), v in grid.items() if cc == col)
@@ -206,7 +226,7 @@ def plot(df: pl.DataFrame, c: pl.DataFrame, path: Path) -> Path:
             e = np.nan_to_num(np.array([v[1] if v[1] is not None else 0.0 for _, v in pts], dtype=float))
             colour = f"C{i % 10}"
             ax.errorbar(x, y, yerr=e, marker="o", ms=4, capsize=3, color=colour, label=column_label(col))
-            ref = PAPER_DOOR_LARGE.get(col) if paper else None
+            ref = paper.get(col) if paper else None
             if ref:
                 kk = sorted(ref)
                 ticks.update(kk)
