@@ -13,11 +13,10 @@ observed q + 2 a dt (a in [-1, 1], dt = 0.08 s), so the action for a joint goal 
 (q* + g(q*) / kp - q) / (2 dt), clipped; the fingers open at a = +1 and close at a = -1.
 
 Sub-task plans (world frame; the gripper's approach axis is the site's z, its closing axis y):
-  microwave:     gripper horizontal, facing the door; grasp the vertical handle bar, swing it
-                 along the door's arc about the hinge, let go, back off;
-  kettle:        gripper horizontal, rolled so the fingers close vertically; grasp the kettle's
-                 handle from the front, lift, carry it to the back-left burner, set it down, let
-                 go, back off;
+  microwave:     gripper facing the door, pitched down onto the vertical handle bar; grasp it,
+                 swing it along the door's arc about the hinge, let go, back off;
+  kettle:        gripper horizontal, facing the kettle; grasp the right-hand post of its handle,
+                 lift, carry it to the back-left burner, set it down, let go, back off;
   light switch:  closed gripper beside the switch lever, sweep it to the left;
   slide cabinet: closed gripper beside the handle bar, push the door to the right.
 The order of the four is drawn at random per episode, and so are the speeds, approach
@@ -55,6 +54,7 @@ KETTLE_POS, KETTLE_QUAT = slice(32, 35), slice(35, 39)
 INIT_Q = np.array([0.148388, -1.768486, 1.843903, -2.476858, 0.260252, 0.712533, 1.595154, 0.047927, 0.037135])
 INIT_KETTLE = np.array([-0.269397, 0.350383, 1.619447])
 KETTLE_GOAL = np.array([-0.23, 0.75, 1.62])     # kitchen_env OBS_ELEMENT_GOALS["kettle"][:3]
+KETTLE_POST = np.array([0.092, 0.0, 0.175])     # the handle's right post, in the kettle body frame
 
 # done tests on the observed object state (the env's test: distance to goal < 0.3)
 _GOALS = {"microwave": (slice(31, 32), np.array([-0.75])),
@@ -183,7 +183,8 @@ class KitchenArm:
 @dataclass
 class _Episode:
     order: list[str]
-    speed: float                      # Cartesian target speed in free space, m / step
+    speed: float                      # Cartesian target speed near things, m / step
+    jspeed: float                     # joint speed of the free-space moves, rad / step
     standoff: float                   # pre-contact distance in front of a handle (m)
     jitter: np.ndarray                # small offset (m) of the pre-contact poses
     pause: int                        # steps of stillness at the start
@@ -193,6 +194,7 @@ class _Episode:
     door_tilt: float                  # gripper pitched down onto the handle bar by this (rad)
     door_follow: float                # fraction of the door's swing the gripper's yaw follows
     lift: float                       # kettle lift height (m)
+    kettle_tilt: float                # gripper pitched down onto the kettle's handle post (rad)
     kettle_goal: np.ndarray           # where the kettle body is carried (world)
     sweep: float                      # light switch: how far past the lever the gripper sweeps (m)
     push: float                       # slide cabinet: how far the door is pushed (m)
@@ -201,11 +203,17 @@ class _Episode:
     phase: int = 0
     t_phase: int = 0
     target: np.ndarray | None = None  # current Cartesian site target
+    q_cmd: np.ndarray | None = None   # joint goal of a free-space move (None: follow `target`)
     R: np.ndarray | None = None       # current site orientation goal
     grip: float = 1.0                 # +1 open, -1 closed
     done: list = field(default_factory=list)
     extra: dict = field(default_factory=dict)
 
+
+# An arm posture from which IK reaches the microwave handle with the gripper facing it and can
+# follow the door's swing (found by IK from the reset posture; another branch of the arm's
+# solutions runs into the joint limits half-way).
+MICROWAVE_SEED = np.array([-1.31, -1.75, 1.98, -1.31, -1.12, 1.11, 2.81])
 
 # site-to-grasp-centre offset along the approach axis (the finger pads span -1.4 .. +3.8 cm from the site)
 REACH = 0.015
@@ -234,12 +242,12 @@ class ScriptedKitchenExpert:
     def new_episode(self, rng: np.random.Generator, order: tuple[str, ...] | None = None) -> _Episode:
         order = order or self.fixed_order
         order = list(order) if order else [SUBTASKS[i] for i in rng.permutation(len(SUBTASKS))]
-        return _Episode(order=order, speed=rng.uniform(0.032, 0.045), standoff=rng.uniform(0.08, 0.13),
+        return _Episode(order=order, speed=rng.uniform(0.032, 0.045), jspeed=rng.uniform(0.1, 0.15), standoff=rng.uniform(0.08, 0.13),
                         jitter=rng.uniform(-1, 1, 3) * np.array([0.02, 0.0, 0.02]),
                         pause=int(rng.integers(0, 4)), gap=int(rng.integers(0, 3)),
-                        door_goal=rng.uniform(-0.8, -0.65), door_rate=rng.uniform(0.05, 0.08),
+                        door_goal=rng.uniform(-0.8, -0.65), door_rate=rng.uniform(0.04, 0.06),
                         door_tilt=rng.uniform(0.4, 0.8), door_follow=rng.uniform(0.3, 0.6),
-                        lift=rng.uniform(0.04, 0.07),
+                        lift=rng.uniform(0.04, 0.07), kettle_tilt=rng.uniform(0.6, 0.9),
                         kettle_goal=KETTLE_GOAL + np.array([rng.uniform(-0.02, 0.02), rng.uniform(-0.07, -0.03), 0.0]),
                         sweep=rng.uniform(0.08, 0.12), push=rng.uniform(0.3, 0.36))
 
@@ -289,9 +297,31 @@ class ScriptedKitchenExpert:
             self._next_task(ep, obs)
         if ep.task is not None:
             getattr(self, "_" + ep.task.replace(" ", "_"))(ep, obs, ee)
-        w_rot = 0.6
-        q_goal = arm.ik(q, ep.target, ep.R, w_rot=w_rot)
+        if ep.q_cmd is not None:        # free-space move: straight in joint space
+            dq = ep.q_cmd - q
+            n = float(np.max(np.abs(dq)))
+            ep.target = ee.copy()
+            return self._action(obs, q + dq * min(1.0, ep.jspeed / max(n, 1e-9)), ep.grip)
+        q_goal = arm.ik(q, ep.target, ep.R, w_rot=0.6)
         return self._action(obs, q_goal, ep.grip)
+
+    def _reach(self, ep: _Episode, q: np.ndarray, p: np.ndarray, R: np.ndarray, seed: np.ndarray | None = None) -> float:
+        """Free-space move to the site pose (p, R): IK from `seed` (first call) or the last
+        solution, then a joint-space move there; returns the largest joint error left."""
+        qs = ep.extra.get("q_pre")
+        first = qs is None
+        if first:
+            qs = np.asarray(seed if seed is not None else q, dtype=np.float64)
+        qs = self.arm.ik(qs, p, R, iters=40 if first else 3)
+        ep.extra["q_pre"] = ep.q_cmd = qs
+        return float(np.max(np.abs(qs - q)))
+
+    def _arrived(self, ep: _Episode, err: float, p: np.ndarray, R: np.ndarray, next_phase: int) -> None:
+        """End a free-space move once the joints are there (or it times out)."""
+        if err < 0.04 or ep.t_phase > 35:
+            ep.q_cmd = None
+            ep.target, ep.R = p.copy(), R.copy()
+            self._enter(ep, next_phase)
 
     def _action(self, obs: np.ndarray, q_goal: np.ndarray, grip: float) -> np.ndarray:
         g = self.arm.gravity(q_goal)
@@ -346,135 +376,133 @@ class ScriptedKitchenExpert:
         if ep.phase == 0:            # to the pre-grasp pose in front of the handle, gripper open
             if ep.t_phase <= 0:
                 return
-            p, ep.R = door(theta, ep.standoff)
+            p, R = door(theta, ep.standoff)
+            p = p + ep.jitter
             ep.grip = 1.0
-            left = self._move(ep, p + ep.jitter, ep.speed)
-            if (left < 1e-6 and np.linalg.norm(ee - ep.target) < 0.03) or ep.t_phase > 40:
-                self._enter(ep, 1)
+            self._arrived(ep, self._reach(ep, obs[:7], p, R, MICROWAVE_SEED), p, R, 1)
         elif ep.phase == 1:          # in onto the handle
             p, ep.R = door(theta, 0.0)
             self._move(ep, p, 0.6 * ep.speed)
-            if np.linalg.norm(ee - p) < 0.012 or ep.t_phase > 20:
+            if np.linalg.norm(ee - p) < 0.012 or ep.t_phase > 15:
                 self._enter(ep, 2)
         elif ep.phase == 2:          # close the gripper
             ep.grip = -1.0
-            if ep.t_phase >= 4:
+            if ep.t_phase >= 3:
                 self._enter(ep, 3)
                 ep.extra["th"] = theta
         elif ep.phase == 3:          # swing the door open along its arc
-            th = max(ep.door_goal, ep.extra["th"] - ep.door_rate, theta - 0.25)
+            th = max(ep.door_goal, ep.extra["th"] - ep.door_rate, theta - 0.12)
             ep.extra["th"] = th
             ep.target, ep.R = door(th, 0.0)
-            if theta <= ep.door_goal + 0.08 or ep.t_phase > 40:
+            if theta <= ep.door_goal + 0.08 or ep.t_phase > 45:
                 self._enter(ep, 4)
         elif ep.phase == 4:          # let go and back off
             ep.grip = 1.0
             if ep.t_phase >= 2:
                 p, _ = door(theta, 0.12)
                 self._move(ep, p, ep.speed)
-                if ep.t_phase >= 6:
+                if ep.t_phase >= 5:
                     self._finish(ep)
 
     def _kettle(self, ep: _Episode, obs: np.ndarray, ee: np.ndarray) -> None:
-        handle = self.arm.site("kettle")
-        fwd = np.array([0.0, 1.0, 0.0])
-        R = frame(fwd, np.array([0.0, 0.0, 1.0]))       # fingers close vertically
-        ep.R = R
-        grasp = handle - fwd * REACH
+        # grasp the handle's right-hand post (a vertical bar, 4.6 cm thick: the 6.4 cm handle
+        # itself leaves the 8 cm gripper no room) from the front, lift, carry, set down
+        fwd = np.array([0.0, np.cos(ep.kettle_tilt), -np.sin(ep.kettle_tilt)])   # pitched down
+        R = frame(fwd, np.array([1.0, 0.0, 0.0]))
+        body = obs[KETTLE_POS]
+        post = body + KETTLE_POST
+        grasp = post - fwd * REACH
         if ep.phase == 0:
             if ep.t_phase <= 0:
                 return
             ep.grip = 1.0
-            left = self._move(ep, grasp - fwd * ep.standoff + ep.jitter * np.array([0.5, 0, 0.3]), ep.speed)
-            if (left < 1e-6 and np.linalg.norm(ee - ep.target) < 0.03) or ep.t_phase > 40:
+            p = grasp - fwd * (ep.standoff + 0.05) + np.array([0.0, 0.0, 0.05]) + ep.jitter * np.array([0.3, 0.0, 0.3])
+            ep.R = R
+            left = self._move(ep, p, ep.speed)
+            if (left < 1e-6 and np.linalg.norm(ee - p) < 0.02) or ep.t_phase > 35:
                 self._enter(ep, 1)
-        elif ep.phase == 1:
+        elif ep.phase == 1:          # in onto the post
+            ep.R = R
             self._move(ep, grasp, 0.6 * ep.speed)
-            if np.linalg.norm(ee - grasp) < 0.012 or ep.t_phase > 20:
+            if np.linalg.norm(ee - grasp) < 0.01 or ep.t_phase > 15:
                 self._enter(ep, 2)
-        elif ep.phase == 2:
+        elif ep.phase == 2:          # close
             ep.grip = -1.0
-            if ep.t_phase >= 5:
+            if ep.t_phase >= 3:
                 self._enter(ep, 3)
-                ep.extra["lift"] = ep.target + np.array([0.0, 0.0, ep.lift])
+                ep.extra["off"] = grasp - body      # the grasp, relative to the kettle body
+                ep.extra["lift"] = grasp + np.array([0.0, 0.0, ep.lift])
         elif ep.phase == 3:          # lift
             self._move(ep, ep.extra["lift"], 0.03)
-            if ep.t_phase >= 3:
+            if ep.t_phase >= 2:
                 self._enter(ep, 4)
-        elif ep.phase == 4:          # carry over the goal burner
-            off = ep.target - obs[KETTLE_POS]          # keep the grasp's offset from the kettle body
-            ep.extra.setdefault("off", ep.extra["lift"] - INIT_KETTLE)
-            goal = ep.kettle_goal + ep.extra["off"]
+        elif ep.phase == 4:          # carry it over the goal burner
+            goal = ep.kettle_goal + ep.extra["off"] + np.array([0.0, 0.0, ep.lift])
             left = self._move(ep, goal, 0.8 * ep.speed)
-            del off
-            if left < 1e-6 or ep.t_phase > 40:
+            if (left < 1e-6 and np.linalg.norm(ee - goal) < 0.03) or ep.t_phase > 30:
                 self._enter(ep, 5)
         elif ep.phase == 5:          # set it down
-            goal = ep.kettle_goal + ep.extra["off"] - np.array([0.0, 0.0, ep.lift - 0.005])
+            goal = ep.kettle_goal + ep.extra["off"] + np.array([0.0, 0.0, 0.005])
             self._move(ep, goal, 0.02)
-            if ep.t_phase >= 4:
+            if ep.t_phase >= 3:
                 self._enter(ep, 6)
         elif ep.phase == 6:          # let go, back off
             ep.grip = 1.0
             if ep.t_phase >= 2:
-                self._move(ep, ep.target - fwd * 0.1 + np.array([0, 0, 0.03]), ep.speed)
-                if ep.t_phase >= 5:
+                self._move(ep, ep.target - fwd * 0.1 + np.array([0.0, 0.0, 0.05]), ep.speed)
+                if ep.t_phase >= 4:
                     self._finish(ep)
 
     def _light_switch(self, ep: _Episode, obs: np.ndarray, ee: np.ndarray) -> None:
         fwd = np.array([0.0, 1.0, 0.0])
-        ep.R = frame(fwd, np.array([1.0, 0.0, 0.0]))
+        R = frame(fwd, np.array([1.0, 0.0, 0.0]))
         lever = self.arm.site("light")
         if ep.phase == 0:
             if ep.t_phase <= 0:
                 return
             ep.grip = -1.0
             ep.extra.setdefault("x0", lever[0])
-            goal = lever + np.array([0.07, -REACH - ep.standoff, 0.0]) + ep.jitter * np.array([0.3, 0, 0.5])
-            left = self._move(ep, goal, ep.speed)
-            if (left < 1e-6 and np.linalg.norm(ee - ep.target) < 0.03) or ep.t_phase > 40:
-                self._enter(ep, 1)
+            p = lever + np.array([0.07, -REACH - ep.standoff, 0.0]) + ep.jitter * np.array([0.3, 0, 0.5])
+            self._arrived(ep, self._reach(ep, obs[:7], p, R), p, R, 1)
         elif ep.phase == 1:          # in beside the lever
-            goal = np.array([ep.extra["x0"] + 0.07, lever[1] - REACH + 0.005, lever[2]])
+            goal = np.array([ep.extra["x0"] + 0.07, lever[1] - REACH + 0.02, lever[2]])
             self._move(ep, goal, 0.6 * ep.speed)
-            if np.linalg.norm(ee - goal) < 0.015 or ep.t_phase > 20:
+            if np.linalg.norm(ee - goal) < 0.015 or ep.t_phase > 15:
                 self._enter(ep, 2)
         elif ep.phase == 2:          # sweep it left
             goal = np.array([ep.extra["x0"] - ep.sweep, ep.target[1], ep.target[2]])
             left = self._move(ep, goal, 0.025)
-            if subtask_done(obs, "light switch", 0.15) or left < 1e-6 or ep.t_phase > 30:
+            if subtask_done(obs, "light switch", 0.15) or left < 1e-6 or ep.t_phase > 25:
                 self._enter(ep, 3)
         elif ep.phase == 3:          # back off
             self._move(ep, ep.target - fwd * 0.1, ep.speed)
-            if ep.t_phase >= 4:
+            if ep.t_phase >= 3:
                 self._finish(ep)
 
     def _slide_cabinet(self, ep: _Episode, obs: np.ndarray, ee: np.ndarray) -> None:
         fwd = np.array([0.0, 1.0, 0.0])
-        ep.R = frame(fwd, np.array([1.0, 0.0, 0.0]))
+        R = frame(fwd, np.array([1.0, 0.0, 0.0]))
         bar = self.arm.site("slide")
         if ep.phase == 0:
             if ep.t_phase <= 0:
                 return
             ep.grip = -1.0
             ep.extra.setdefault("x0", bar[0])
-            goal = bar + np.array([-0.065, -REACH - ep.standoff, 0.0]) + ep.jitter * np.array([0.3, 0, 1.0])
-            left = self._move(ep, goal, ep.speed)
-            if (left < 1e-6 and np.linalg.norm(ee - ep.target) < 0.03) or ep.t_phase > 40:
-                self._enter(ep, 1)
+            p = bar + np.array([-0.065, -REACH - ep.standoff, 0.0]) + ep.jitter * np.array([0.3, 0, 1.0])
+            self._arrived(ep, self._reach(ep, obs[:7], p, R), p, R, 1)
         elif ep.phase == 1:
-            goal = np.array([bar[0] - 0.065, bar[1] - REACH + 0.005, bar[2]])
+            goal = np.array([bar[0] - 0.065, bar[1] - REACH + 0.02, bar[2]])
             self._move(ep, goal, 0.6 * ep.speed)
-            if np.linalg.norm(ee - goal) < 0.015 or ep.t_phase > 20:
+            if np.linalg.norm(ee - goal) < 0.015 or ep.t_phase > 15:
                 self._enter(ep, 2)
         elif ep.phase == 2:          # push the door to the right
             goal = np.array([ep.extra["x0"] + ep.push, ep.target[1], ep.target[2]])
             left = self._move(ep, goal, 0.03)
-            if obs[SLIDE] >= ep.push - 0.04 or left < 1e-6 or ep.t_phase > 30:
+            if obs[SLIDE] >= ep.push - 0.04 or left < 1e-6 or ep.t_phase > 25:
                 self._enter(ep, 3)
         elif ep.phase == 3:
             self._move(ep, ep.target - fwd * 0.1, ep.speed)
-            if ep.t_phase >= 4:
+            if ep.t_phase >= 3:
                 self._finish(ep)
 
 
