@@ -5,7 +5,8 @@
 
 Kinds: "gaussian" (N(0, I)), "cvae:RUN" (a fitted CVAE), "dapg:PATH" (a DAPG expert policy),
 "heuristic[:NOISE]" (the task's hand-written heuristic: door, hammer, or the grasp heuristic
-on a grasp task), "grasp-heuristic". Any ref may end in degradations, "+noise=SIGMA" and
+on a grasp task), "grasp-heuristic", "scripted" (the task's scripted expert: Franka Kitchen's or
+the door's, pipeline/sources/scripted_source.py). Any ref may end in degradations, "+noise=SIGMA" and
 "+blend=P" (pipeline/sources/degrade.py). Another kind is added by putting its factory
 `(arg, ctx) -> Source` into SOURCE_KINDS.
 """
@@ -21,6 +22,7 @@ from pipeline.sources.degrade import degrade
 from pipeline.sources.grasp import GraspHeuristicSource, make_grasp_heuristic
 from pipeline.sources.heuristic import make_heuristic_source
 from pipeline.sources.ref import SourceRef
+from pipeline.sources.scripted_source import make_scripted_source
 
 
 def _heuristic(arg: str, ctx: SourceContext) -> Source:
@@ -36,9 +38,10 @@ SOURCE_KINDS: dict[str, Callable[[str, SourceContext], Source]] = {
     "dapg": make_dapg_source,
     "heuristic": _heuristic,
     "grasp-heuristic": make_grasp_heuristic,
+    "scripted": make_scripted_source,
 }
 SOURCE_ARGS = {"cvae": "RUN", "dapg": "PATH"}   # built-in kinds that need ":ARG"
-NO_ARGS = ("gaussian", "grasp-heuristic")        # ... and those that take none (heuristic:NOISE is optional)
+NO_ARGS = ("gaussian", "grasp-heuristic", "scripted")   # ... and those that take none (heuristic:NOISE is optional)
 
 
 def make_source(ref: str, ctx: SourceContext) -> Source:

@@ -1,0 +1,122 @@
+"""A task's scripted expert as a source: "scripted" (the Franka Kitchen expert on "kitchen",
+the door expert on "adroit-door").
+
+The scripted experts (pipeline/sources/kitchen_scripted.py, scripted.py) are closed-loop
+controllers with per-episode state (sub-task order or mode, phase, timing). The rollout loop
+samples a source one episode at a time with that episode's own generator, seeded with the
+episode key (pipeline.rollout._source_sample), so the source keeps one expert episode per key
+(`generator.initial_seed()`) and starts a new one, its parameters drawn from
+np.random.default_rng(key), when the observation jumps back to the env's reset state. Called
+without a generator, or on a batch (as training does with dataset windows), each row gets its
+own episode by position in the batch, started afresh whenever it looks like an episode start.
+
+    o   = unnormalize(obs[:, -1])               (B, O) raw, the newest observation
+    a   = expert step on o                      (B, A) in the env's [-1, 1] box
+    out = normalize(a) repeated over the chunk   (B, H, A) normalised
+
+Only the chunk's current entry (obs_horizon - 1) is closed loop: the expert advances one step
+per call, so evaluate it with action_horizon 1 (the entries after it repeat the action).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from pipeline.sources.base import SourceContext
+
+MAX_EPISODES = 512      # episodes kept (oldest dropped first)
+
+
+@dataclass
+class _Adapter:
+    make: Callable[[], object]                          # () -> expert
+    new_episode: Callable[[object, np.random.Generator], object]
+    step: Callable[[object, object, np.ndarray], np.ndarray]
+    is_start: Callable[[np.ndarray, np.ndarray | None, object], bool]   # (obs, prev obs, episode)
+    max_steps: int
+    files: tuple[str, ...]
+
+
+def _kitchen() -> _Adapter:
+    from pipeline.sources import kitchen_scripted as K  # noqa: PLC0415
+
+    return _Adapter(make=lambda: K.ScriptedKitchenExpert(seed=0),
+                    new_episode=lambda ex, rng: ex.new_episode(rng),
+                    step=lambda ex, ep, o: ex.step(ep, o),
+                    is_start=lambda o, prev, ep: K.is_episode_start(o, prev),
+                    max_steps=K.MAX_STEPS, files=(K.__file__,))
+
+
+def _door() -> _Adapter:
+    from pipeline.sources import _adroit as A  # noqa: PLC0415
+    from pipeline.sources import scripted as S  # noqa: PLC0415
+
+    return _Adapter(make=lambda: S.ScriptedDoorExpert(seed=0),
+                    new_episode=lambda ex, rng: ex._new_episode(rng),
+                    step=lambda ex, ep, o: ex._act(ep, o),
+                    is_start=lambda o, prev, ep: prev is None or S.is_reset_obs(o),
+                    max_steps=200, files=(S.__file__, A.__file__))
+
+
+EXPERTS: dict[str, Callable[[], _Adapter]] = {"kitchen": _kitchen, "adroit-door": _door}
+
+
+class _Row:
+    __slots__ = ("episode", "prev", "steps")
+
+    def __init__(self, episode):
+        self.episode, self.prev, self.steps = episode, None, 0
+
+
+class ScriptedSource:
+    """See the module docstring."""
+
+    def __init__(self, ctx: SourceContext):
+        if ctx.task not in EXPERTS:
+            raise ValueError(f"scripted source: no scripted expert for task {ctx.task!r}; known: "
+                             f"{', '.join(EXPERTS)}")
+        self.ref, self.ctx = "scripted", ctx
+        self.adapter = EXPERTS[ctx.task]()
+        self.expert = self.adapter.make()
+        self.code_files = self.adapter.files
+        self._episodes: dict[object, _Row] = {}
+
+    def _row(self, key, obs: np.ndarray, seed: int | None) -> _Row:
+        row = self._episodes.get(key)
+        if row is None or row.steps >= self.adapter.max_steps or self.adapter.is_start(obs, row.prev, row.episode):
+            rng = np.random.default_rng(seed)
+            row = _Row(self.adapter.new_episode(self.expert, rng))
+            self._episodes.pop(key, None)
+            self._episodes[key] = row
+            while len(self._episodes) > MAX_EPISODES:
+                self._episodes.pop(next(iter(self._episodes)))
+        return row
+
+    def act(self, raw: np.ndarray, generator: torch.Generator | None = None) -> np.ndarray:
+        """Raw observations (B, O) -> env actions (B, A), one expert step per row."""
+        out = np.empty((len(raw), self.ctx.action_dim))
+        for i, o in enumerate(raw):
+            if generator is not None and len(raw) == 1:
+                seed = int(generator.initial_seed())
+                key = ("episode", seed)
+            else:
+                seed, key = None, ("row", i)
+            row = self._row(key, o, seed)
+            out[i] = self.adapter.step(self.expert, row.episode, o)
+            row.prev, row.steps = o.copy(), row.steps + 1
+        return out
+
+    def sample(self, obs: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        """obs (B, obs_horizon, obs_dim) normalised -> (B, pred_horizon, action_dim) normalised."""
+        raw = self.ctx.normalizer.obs.unnormalize(obs[:, -1].detach().to("cpu", torch.float64)).numpy()
+        act = torch.as_tensor(np.clip(self.act(raw, generator), -1.0, 1.0), dtype=torch.float64)
+        out = self.ctx.normalizer.action.normalize(act).to(device=obs.device, dtype=obs.dtype)
+        return out[:, None].expand(-1, self.ctx.pred_horizon, -1).contiguous()
+
+
+def make_scripted_source(arg: str, ctx: SourceContext) -> ScriptedSource:
+    return ScriptedSource(ctx)
