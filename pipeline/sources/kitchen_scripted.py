@@ -17,7 +17,7 @@ Sub-task plans (world frame; the gripper's approach axis is the site's z, its cl
                  swing it along the door's arc about the hinge, let go, back off;
   kettle:        gripper horizontal, facing the kettle; grasp the right-hand post of its handle,
                  lift, carry it to the back-left burner, set it down, let go, back off;
-  light switch:  closed gripper beside the switch lever, sweep it to the left;
+  light switch:  closed gripper beside the switch lever, sweep it round its pivot to the left;
   slide cabinet: closed gripper beside the handle bar, push the door to the right.
 The order of the four is drawn at random per episode, and so are the speeds, approach
 offsets, pauses, how far each thing is pushed and how high the kettle is lifted, so that
@@ -114,6 +114,7 @@ class KitchenArm:
         self.sites = {k: name(S, v) for k, v in (("micro", "microhandle_site"), ("kettle", "kettle_site"),
                                                    ("light", "light_site"), ("slide", "slide_site"))}
         door = name(mujoco.mjtObj.mjOBJ_BODY, "microdoorroot")
+        switch = name(mujoco.mjtObj.mjOBJ_BODY, "lightswitchroot")
         self.lo = self.model.jnt_range[:7, 0] + 0.01
         self.hi = self.model.jnt_range[:7, 1] - 0.01
         self._jp = np.zeros((3, self.model.nv))
@@ -125,6 +126,9 @@ class KitchenArm:
         R = self.data.xmat[door].reshape(3, 3)
         self.door_yaw0 = float(np.arctan2(R[1, 0], R[0, 0]))
         self.handle_in_door = R.T @ (self.data.site_xpos[self.sites["micro"]] - self.hinge)
+        # the light switch lever: its pivot (world; it turns about z) and its tip relative to it
+        self.switch_pivot = self.data.xpos[switch].copy()
+        self.switch_tip = self.data.site_xpos[self.sites["light"]] - self.switch_pivot
 
     def set_obs(self, obs: np.ndarray) -> None:
         obs = np.asarray(obs, dtype=np.float64)
@@ -196,7 +200,9 @@ class _Episode:
     lift: float                       # kettle lift height (m)
     kettle_tilt: float                # gripper pitched down onto the kettle's handle post (rad)
     kettle_goal: np.ndarray           # where the kettle body is carried (world)
-    sweep: float                      # light switch: how far past the lever the gripper sweeps (m)
+    switch_reach: float               # light switch: pushed this fraction of the lever's length out
+    switch_goal: float                # ... round to this angle (rad)
+    switch_rate: float                # ... at this rate (rad / step)
     push: float                       # slide cabinet: how far the door is pushed (m)
     t: int = 0
     task: str | None = None           # current sub-task
@@ -242,14 +248,15 @@ class ScriptedKitchenExpert:
     def new_episode(self, rng: np.random.Generator, order: tuple[str, ...] | None = None) -> _Episode:
         order = order or self.fixed_order
         order = list(order) if order else [SUBTASKS[i] for i in rng.permutation(len(SUBTASKS))]
-        return _Episode(order=order, speed=rng.uniform(0.032, 0.045), jspeed=rng.uniform(0.1, 0.15), standoff=rng.uniform(0.08, 0.13),
+        return _Episode(order=order, speed=rng.uniform(0.032, 0.045), jspeed=rng.uniform(0.13, 0.16), standoff=rng.uniform(0.08, 0.13),
                         jitter=rng.uniform(-1, 1, 3) * np.array([0.02, 0.0, 0.02]),
                         pause=int(rng.integers(0, 4)), gap=int(rng.integers(0, 3)),
                         door_goal=rng.uniform(-0.8, -0.65), door_rate=rng.uniform(0.04, 0.06),
                         door_tilt=rng.uniform(0.4, 0.8), door_follow=rng.uniform(0.3, 0.6),
                         lift=rng.uniform(0.04, 0.07), kettle_tilt=rng.uniform(0.6, 0.9),
                         kettle_goal=KETTLE_GOAL + np.array([rng.uniform(-0.02, 0.02), rng.uniform(-0.07, -0.03), 0.0]),
-                        sweep=rng.uniform(0.08, 0.12), push=rng.uniform(0.3, 0.36))
+                        switch_reach=rng.uniform(0.7, 0.9), switch_goal=rng.uniform(-0.7, -0.6),
+                        switch_rate=rng.uniform(0.08, 0.12), push=rng.uniform(0.3, 0.36))
 
     @property
     def order(self) -> list[str] | None:
@@ -454,25 +461,38 @@ class ScriptedKitchenExpert:
                     self._finish(ep)
 
     def _light_switch(self, ep: _Episode, obs: np.ndarray, ee: np.ndarray) -> None:
+        # closed fingers beside the lever (on its right), swept round its pivot to the left
+        arm = self.arm
         fwd = np.array([0.0, 1.0, 0.0])
         R = frame(fwd, np.array([1.0, 0.0, 0.0]))
-        lever = self.arm.site("light")
+        lat = float(obs[LIGHT])
+
+        def beside(angle: float, out: float) -> np.ndarray:
+            """Site position with the finger pads `out` m right of the lever's tip end, the
+            lever at `angle`."""
+            Rz = rot_z(angle)
+            tip = Rz @ arm.switch_tip
+            side = Rz @ np.array([1.0, 0.0, 0.0])
+            p = arm.switch_pivot + ep.switch_reach * tip + out * side
+            return p - fwd * REACH
+
         if ep.phase == 0:
             if ep.t_phase <= 0:
                 return
             ep.grip = -1.0
-            ep.extra.setdefault("x0", lever[0])
-            p = lever + np.array([0.07, -REACH - ep.standoff, 0.0]) + ep.jitter * np.array([0.3, 0, 0.5])
+            p = beside(lat, 0.05) - fwd * ep.standoff + ep.jitter * np.array([0.3, 0, 0.5])
             self._arrived(ep, self._reach(ep, obs[:7], p, R), p, R, 1)
         elif ep.phase == 1:          # in beside the lever
-            goal = np.array([ep.extra["x0"] + 0.07, lever[1] - REACH + 0.02, lever[2]])
+            goal = beside(lat, 0.045)
+            ep.R = R
             self._move(ep, goal, 0.6 * ep.speed)
-            if np.linalg.norm(ee - goal) < 0.015 or ep.t_phase > 15:
+            if np.linalg.norm(ee - goal) < 0.02 or ep.t_phase > 10:
                 self._enter(ep, 2)
-        elif ep.phase == 2:          # sweep it left
-            goal = np.array([ep.extra["x0"] - ep.sweep, ep.target[1], ep.target[2]])
-            left = self._move(ep, goal, 0.025)
-            if subtask_done(obs, "light switch", 0.15) or left < 1e-6 or ep.t_phase > 25:
+                ep.extra["a"] = lat
+        elif ep.phase == 2:          # sweep it round to the left
+            ep.extra["a"] = max(ep.switch_goal, ep.extra["a"] - ep.switch_rate, lat - 0.3)
+            self._move(ep, beside(ep.extra["a"], 0.03), 0.05)
+            if lat <= ep.switch_goal + 0.1 or ep.t_phase > 25:
                 self._enter(ep, 3)
         elif ep.phase == 3:          # back off
             self._move(ep, ep.target - fwd * 0.1, ep.speed)
