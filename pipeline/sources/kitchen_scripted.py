@@ -220,6 +220,9 @@ class _Episode:
 # follow the door's swing (found by IK from the reset posture; another branch of the arm's
 # solutions runs into the joint limits half-way).
 MICROWAVE_SEED = np.array([-1.31, -1.75, 1.98, -1.31, -1.12, 1.11, 2.81])
+# ... and one from which it reaches the kettle's handle post (gripper pitched down 0.6 - 0.9 rad)
+# and can carry the kettle to the back burner without leaving the branch (multi-start IK).
+KETTLE_SEED = np.array([-0.15, -1.18, 1.99, -3.03, 2.0, 1.1, -0.08])
 
 # site-to-grasp-centre offset along the approach axis (the finger pads span -1.4 .. +3.8 cm from the site)
 REACH = 0.015
@@ -423,11 +426,8 @@ class ScriptedKitchenExpert:
             if ep.t_phase <= 0:
                 return
             ep.grip = 1.0
-            p = grasp - fwd * (ep.standoff + 0.05) + np.array([0.0, 0.0, 0.05]) + ep.jitter * np.array([0.3, 0.0, 0.3])
-            ep.R = R
-            left = self._move(ep, p, ep.speed)
-            if (left < 1e-6 and np.linalg.norm(ee - p) < 0.02) or ep.t_phase > 35:
-                self._enter(ep, 1)
+            p = grasp - fwd * ep.standoff + np.array([0.0, 0.0, 0.03]) + ep.jitter * np.array([0.3, 0.0, 0.3])
+            self._arrived(ep, self._reach(ep, obs[:7], p, R, KETTLE_SEED), p, R, 1)
         elif ep.phase == 1:          # in onto the post
             ep.R = R
             self._move(ep, grasp, 0.6 * ep.speed)
