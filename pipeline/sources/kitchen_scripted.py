@@ -42,6 +42,7 @@ import numpy as np
 SUBTASKS = ("microwave", "kettle", "light switch", "slide cabinet")
 OBS_DIM, ACT_DIM = 59, 9
 MAX_STEPS = 280
+HOME_TOL = 0.45           # rad: near enough the home posture to start the next sub-task
 DT = 0.08                 # env step (40 x 2 ms)
 VEL_SCALE = 2.0           # action 1 = 2 rad/s (franka_env: act_rng = 2)
 KP = np.array([870.0] * 4 + [120.0] * 3)   # position-servo gains of the 7 arm joints
@@ -204,6 +205,7 @@ class _Episode:
     switch_goal: float                # ... round to this angle (rad)
     switch_rate: float                # ... at this rate (rad / step)
     push: float                       # slide cabinet: how far the door is pushed (m)
+    home: np.ndarray = field(default_factory=lambda: INIT_Q[:7].copy())   # posture between sub-tasks
     t: int = 0
     task: str | None = None           # current sub-task
     phase: int = 0
@@ -222,6 +224,7 @@ class _Episode:
 MICROWAVE_SEED = np.array([-1.31, -1.75, 1.98, -1.31, -1.12, 1.11, 2.81])
 # ... and one from which it reaches the kettle's handle post (gripper pitched down 0.6 - 0.9 rad)
 # and can carry the kettle to the back burner without leaving the branch (multi-start IK).
+SEEDED = ("microwave", "kettle")   # sub-tasks whose approach is a joint-space move into a seeded branch
 KETTLE_SEED = np.array([-0.15, -1.18, 1.99, -3.03, 2.0, 1.1, -0.08])
 
 # site-to-grasp-centre offset along the approach axis (the finger pads span -1.4 .. +3.8 cm from the site)
@@ -251,15 +254,16 @@ class ScriptedKitchenExpert:
     def new_episode(self, rng: np.random.Generator, order: tuple[str, ...] | None = None) -> _Episode:
         order = order or self.fixed_order
         order = list(order) if order else [SUBTASKS[i] for i in rng.permutation(len(SUBTASKS))]
-        return _Episode(order=order, speed=rng.uniform(0.032, 0.045), jspeed=rng.uniform(0.13, 0.16), standoff=rng.uniform(0.08, 0.13),
+        return _Episode(order=order, speed=rng.uniform(0.045, 0.06), jspeed=rng.uniform(0.14, 0.16), standoff=rng.uniform(0.08, 0.13),
                         jitter=rng.uniform(-1, 1, 3) * np.array([0.02, 0.0, 0.02]),
                         pause=int(rng.integers(0, 4)), gap=int(rng.integers(0, 3)),
-                        door_goal=rng.uniform(-0.8, -0.65), door_rate=rng.uniform(0.04, 0.06),
+                        door_goal=rng.uniform(-0.7, -0.6), door_rate=rng.uniform(0.05, 0.07),
                         door_tilt=rng.uniform(0.4, 0.8), door_follow=rng.uniform(0.3, 0.6),
                         lift=rng.uniform(0.04, 0.07), kettle_tilt=rng.uniform(0.6, 0.9),
                         kettle_goal=KETTLE_GOAL + np.array([rng.uniform(-0.02, 0.02), rng.uniform(-0.07, -0.03), 0.0]),
                         switch_reach=rng.uniform(0.7, 0.9), switch_goal=rng.uniform(-0.7, -0.6),
-                        switch_rate=rng.uniform(0.08, 0.12), push=rng.uniform(0.3, 0.36))
+                        switch_rate=rng.uniform(0.08, 0.12), push=rng.uniform(0.3, 0.36),
+                        home=np.clip(INIT_Q[:7] + rng.uniform(-0.1, 0.1, 7), self.arm.lo + 0.05, self.arm.hi - 0.05))
 
     @property
     def order(self) -> list[str] | None:
@@ -305,7 +309,13 @@ class ScriptedKitchenExpert:
             return self._action(obs, arm.ik(q, ep.target, ep.R), ep.grip)
         if ep.task is None or ep.task in ep.done:
             self._next_task(ep, obs)
-        if ep.task is not None:
+        if ep.task is not None and ep.phase < 0:     # back to the home posture between sub-tasks
+            ep.q_cmd = ep.home
+            if np.max(np.abs(ep.home - q)) < HOME_TOL or ep.t_phase > 30:
+                ep.q_cmd = None
+                ep.target, ep.R = ee.copy(), R_now.copy()
+                self._enter(ep, 0)
+        elif ep.task is not None:
             getattr(self, "_" + ep.task.replace(" ", "_"))(ep, obs, ee)
         if ep.q_cmd is not None:        # free-space move: straight in joint space
             dq = ep.q_cmd - q
@@ -328,7 +338,7 @@ class ScriptedKitchenExpert:
 
     def _arrived(self, ep: _Episode, err: float, p: np.ndarray, R: np.ndarray, next_phase: int) -> None:
         """End a free-space move once the joints are there (or it times out)."""
-        if err < 0.04 or ep.t_phase > 35:
+        if err < 0.08 or ep.t_phase > 30:
             ep.q_cmd = None
             ep.target, ep.R = p.copy(), R.copy()
             self._enter(ep, next_phase)
@@ -347,6 +357,9 @@ class ScriptedKitchenExpert:
         todo = [n for n in ep.order if n not in ep.done]
         ep.task = todo[0] if todo else None
         ep.phase, ep.t_phase = 0, -ep.gap if ep.done else 0
+        if ep.task in SEEDED and ep.done and np.max(np.abs(ep.home - obs[:7])) > HOME_TOL:
+            ep.phase = -1           # come back to the home posture first: the joint-space move to
+            # the microwave's or kettle's IK branch is only known to be clear of things from there
         ep.extra = {}
         if ep.task is None:         # all done: hold still, gripper open
             ep.grip = 1.0
@@ -393,7 +406,7 @@ class ScriptedKitchenExpert:
         elif ep.phase == 1:          # in onto the handle
             p, ep.R = door(theta, 0.0)
             self._move(ep, p, 0.6 * ep.speed)
-            if np.linalg.norm(ee - p) < 0.012 or ep.t_phase > 15:
+            if np.linalg.norm(ee - p) < 0.015 or ep.t_phase > 10:
                 self._enter(ep, 2)
         elif ep.phase == 2:          # close the gripper
             ep.grip = -1.0
@@ -404,7 +417,7 @@ class ScriptedKitchenExpert:
             th = max(ep.door_goal, ep.extra["th"] - ep.door_rate, theta - 0.12)
             ep.extra["th"] = th
             ep.target, ep.R = door(th, 0.0)
-            if theta <= ep.door_goal + 0.08 or ep.t_phase > 45:
+            if theta <= ep.door_goal + 0.05 or ep.t_phase > 40:
                 self._enter(ep, 4)
         elif ep.phase == 4:          # let go and back off
             ep.grip = 1.0
@@ -431,7 +444,7 @@ class ScriptedKitchenExpert:
         elif ep.phase == 1:          # in onto the post
             ep.R = R
             self._move(ep, grasp, 0.6 * ep.speed)
-            if np.linalg.norm(ee - grasp) < 0.01 or ep.t_phase > 15:
+            if np.linalg.norm(ee - grasp) < 0.012 or ep.t_phase > 10:
                 self._enter(ep, 2)
         elif ep.phase == 2:          # close
             ep.grip = -1.0
@@ -513,7 +526,7 @@ class ScriptedKitchenExpert:
         elif ep.phase == 1:
             goal = np.array([bar[0] - 0.065, bar[1] - REACH + 0.02, bar[2]])
             self._move(ep, goal, 0.6 * ep.speed)
-            if np.linalg.norm(ee - goal) < 0.015 or ep.t_phase > 15:
+            if np.linalg.norm(ee - goal) < 0.02 or ep.t_phase > 10:
                 self._enter(ep, 2)
         elif ep.phase == 2:          # push the door to the right
             goal = np.array([ep.extra["x0"] + ep.push, ep.target[1], ep.target[2]])
