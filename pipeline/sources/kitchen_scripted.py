@@ -493,10 +493,10 @@ class ScriptedKitchenExpert:
             if ep.t_phase <= 0:
                 return
             ep.grip = -1.0
-            p = beside(lat, 0.05) - fwd * ep.standoff + ep.jitter * np.array([0.3, 0, 0.5])
+            p = beside(lat, 0.075) - fwd * ep.standoff + ep.jitter * np.array([0.3, 0, 0.5])
             self._arrived(ep, self._reach(ep, obs[:7], p, R), p, R, 1)
         elif ep.phase == 1:          # in beside the lever
-            goal = beside(lat, 0.045)
+            goal = beside(lat, 0.07)
             ep.R = R
             self._move(ep, goal, 0.6 * ep.speed)
             if np.linalg.norm(ee - goal) < 0.02 or ep.t_phase > 10:
@@ -504,7 +504,7 @@ class ScriptedKitchenExpert:
                 ep.extra["a"] = lat
         elif ep.phase == 2:          # sweep it round to the left
             ep.extra["a"] = max(ep.switch_goal, ep.extra["a"] - ep.switch_rate, lat - 0.3)
-            self._move(ep, beside(ep.extra["a"], 0.03), 0.05)
+            self._move(ep, beside(ep.extra["a"], 0.02), 0.05)
             if lat <= ep.switch_goal + 0.1 or ep.t_phase > 25:
                 self._enter(ep, 3)
         elif ep.phase == 3:          # back off
