@@ -199,6 +199,7 @@ class _Episode:
     door_tilt: float                  # gripper pitched down onto the handle bar by this (rad)
     door_follow: float                # fraction of the door's swing the gripper's yaw follows
     lift: float                       # kettle lift height (m)
+    carry_speed: float                # top speed carrying the kettle (m / step)
     kettle_tilt: float                # gripper pitched down onto the kettle's handle post (rad)
     kettle_goal: np.ndarray           # where the kettle body is carried (world)
     switch_reach: float               # light switch: pushed this fraction of the lever's length out
@@ -259,7 +260,7 @@ class ScriptedKitchenExpert:
                         pause=int(rng.integers(0, 4)), gap=int(rng.integers(0, 3)),
                         door_goal=rng.uniform(-0.7, -0.6), door_rate=rng.uniform(0.05, 0.07),
                         door_tilt=rng.uniform(0.4, 0.8), door_follow=rng.uniform(0.3, 0.6),
-                        lift=rng.uniform(0.04, 0.07), kettle_tilt=rng.uniform(0.6, 0.9),
+                        lift=rng.uniform(0.04, 0.07), carry_speed=rng.uniform(0.03, 0.04), kettle_tilt=rng.uniform(0.6, 0.9),
                         kettle_goal=KETTLE_GOAL + np.array([rng.uniform(-0.02, 0.02), rng.uniform(-0.07, -0.03), 0.0]),
                         switch_reach=rng.uniform(0.7, 0.9), switch_goal=rng.uniform(-0.7, -0.6),
                         switch_rate=rng.uniform(0.08, 0.12), push=rng.uniform(0.3, 0.36),
@@ -457,9 +458,12 @@ class ScriptedKitchenExpert:
             if ep.t_phase >= 2:
                 self._enter(ep, 4)
         elif ep.phase == 4:          # carry it over the goal burner
+            # (smooth speed profile: the kettle hangs from one post and swings round it if jerked)
             goal = ep.kettle_goal + ep.extra["off"] + np.array([0.0, 0.0, ep.lift])
-            left = self._move(ep, goal, 0.8 * ep.speed)
-            if (left < 1e-6 and np.linalg.norm(ee - goal) < 0.03) or ep.t_phase > 30:
+            dist = float(np.linalg.norm(goal - ep.target))
+            v = min(ep.carry_speed, 0.006 * ep.t_phase, 0.004 + 0.25 * dist)
+            left = self._move(ep, goal, v)
+            if (left < 1e-6 and np.linalg.norm(ee - goal) < 0.03) or ep.t_phase > 35:
                 self._enter(ep, 5)
         elif ep.phase == 5:          # set it down
             goal = ep.kettle_goal + ep.extra["off"] + np.array([0.0, 0.0, 0.005])
