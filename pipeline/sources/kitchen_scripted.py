@@ -55,7 +55,7 @@ KETTLE_POS, KETTLE_QUAT = slice(32, 35), slice(35, 39)
 INIT_Q = np.array([0.148388, -1.768486, 1.843903, -2.476858, 0.260252, 0.712533, 1.595154, 0.047927, 0.037135])
 INIT_KETTLE = np.array([-0.269397, 0.350383, 1.619447])
 KETTLE_GOAL = np.array([-0.23, 0.75, 1.62])     # kitchen_env OBS_ELEMENT_GOALS["kettle"][:3]
-KETTLE_POST = np.array([0.092, 0.0, 0.175])     # the handle's right post, in the kettle body frame
+KETTLE_POST = np.array([-0.092, 0.0, 0.175])    # the handle's left post, in the kettle body frame
 
 # done tests on the observed object state (the env's test: distance to goal < 0.3)
 _GOALS = {"microwave": (slice(31, 32), np.array([-0.75])),
@@ -226,7 +226,7 @@ MICROWAVE_SEED = np.array([-1.31, -1.75, 1.98, -1.31, -1.12, 1.11, 2.81])
 # ... and one from which it reaches the kettle's handle post (gripper pitched down 0.6 - 0.9 rad)
 # and can carry the kettle to the back burner without leaving the branch (multi-start IK).
 SEEDED = ("microwave", "kettle")   # sub-tasks whose approach is a joint-space move into a seeded branch
-KETTLE_SEED = np.array([-0.15, -1.18, 1.99, -3.03, 2.0, 1.1, -0.08])
+KETTLE_SEED = np.array([-0.52, -0.73, 1.88, -2.76, 0.36, 1.52, 1.13])
 
 # site-to-grasp-centre offset along the approach axis (the finger pads span -1.4 .. +3.8 cm from the site)
 REACH = 0.015
