@@ -418,7 +418,7 @@ class ScriptedKitchenExpert:
             th = max(ep.door_goal, ep.extra["th"] - ep.door_rate, theta - 0.12)
             ep.extra["th"] = th
             ep.target, ep.R = door(th, 0.0)
-            if theta <= ep.door_goal + 0.05 or ep.t_phase > 40:
+            if subtask_done(obs, "microwave") or theta <= ep.door_goal + 0.05 or ep.t_phase > 40:
                 self._enter(ep, 4)
         elif ep.phase == 4:          # let go and back off
             ep.grip = 1.0
@@ -463,7 +463,7 @@ class ScriptedKitchenExpert:
             dist = float(np.linalg.norm(goal - ep.target))
             v = min(ep.carry_speed, 0.006 * ep.t_phase, 0.004 + 0.25 * dist)
             left = self._move(ep, goal, v)
-            if (left < 1e-6 and np.linalg.norm(ee - goal) < 0.03) or ep.t_phase > 35:
+            if subtask_done(obs, "kettle") or (left < 1e-6 and np.linalg.norm(ee - goal) < 0.03) or ep.t_phase > 35:
                 self._enter(ep, 5)
         elif ep.phase == 5:          # set it down
             goal = ep.kettle_goal + ep.extra["off"] + np.array([0.0, 0.0, 0.005])
@@ -509,7 +509,7 @@ class ScriptedKitchenExpert:
         elif ep.phase == 2:          # sweep it round to the left
             ep.extra["a"] = max(ep.switch_goal, ep.extra["a"] - ep.switch_rate, lat - 0.3)
             self._move(ep, beside(ep.extra["a"], 0.02), 0.05)
-            if lat <= ep.switch_goal + 0.1 or ep.t_phase > 25:
+            if subtask_done(obs, "light switch") or lat <= ep.switch_goal + 0.1 or ep.t_phase > 25:
                 self._enter(ep, 3)
         elif ep.phase == 3:          # back off
             self._move(ep, ep.target - fwd * 0.1, ep.speed)
@@ -535,7 +535,7 @@ class ScriptedKitchenExpert:
         elif ep.phase == 2:          # push the door to the right
             goal = np.array([ep.extra["x0"] + ep.push, ep.target[1], ep.target[2]])
             left = self._move(ep, goal, 0.03)
-            if obs[SLIDE] >= ep.push - 0.04 or left < 1e-6 or ep.t_phase > 25:
+            if subtask_done(obs, "slide cabinet") or obs[SLIDE] >= ep.push - 0.04 or left < 1e-6 or ep.t_phase > 25:
                 self._enter(ep, 3)
         elif ep.phase == 3:
             self._move(ep, ep.target - fwd * 0.1, ep.speed)
