@@ -225,7 +225,7 @@ class _Episode:
 MICROWAVE_SEED = np.array([-1.31, -1.75, 1.98, -1.31, -1.12, 1.11, 2.81])
 # ... and one from which it reaches the kettle's handle post (gripper pitched down 0.6 - 0.9 rad)
 # and can carry the kettle to the back burner without leaving the branch (multi-start IK).
-SEEDED = ("microwave", "kettle")   # sub-tasks whose approach is a joint-space move into a seeded branch
+SEEDED = ("microwave", "kettle", "light switch")   # sub-tasks approached from the home posture
 KETTLE_SEED = np.array([-0.52, -0.73, 1.88, -2.76, 0.36, 1.52, 1.13])
 
 # site-to-grasp-centre offset along the approach axis (the finger pads span -1.4 .. +3.8 cm from the site)
