@@ -166,9 +166,10 @@ class KitchenArm:
         return out[:7]
 
     def ik(self, q: np.ndarray, p_goal: np.ndarray, R_goal: np.ndarray | None, w_rot: float = 0.5,
-           iters: int = 4, damping: float = 0.05, w_posture: float = 0.0) -> np.ndarray:
-        """Arm joints (7,) bringing the site to (p_goal, R_goal): damped least squares from q,
-        optionally with a weak pull towards the reset posture (the arm is redundant)."""
+           iters: int = 4, damping: float = 0.05, posture: np.ndarray | None = None,
+           k_posture: float = 0.1) -> np.ndarray:
+        """Arm joints (7,) bringing the site to (p_goal, R_goal): damped least squares from q;
+        with `posture`, the arm's redundancy (the task's null space) is pulled towards it."""
         q = np.array(q[:7], dtype=np.float64)
         for _ in range(iters):
             p, R, J = self.jacobian(q)
@@ -176,11 +177,12 @@ class KitchenArm:
             if R_goal is not None:
                 err.append(w_rot * 0.5 * sum(np.cross(R[:, i], R_goal[:, i]) for i in range(3)))
                 rows.append(w_rot * J[3:])
-            if w_posture > 0:
-                err.append(w_posture * (INIT_Q[:7] - q))
-                rows.append(w_posture * np.eye(7))
             A, b = np.vstack(rows), np.concatenate(err)
-            dq = np.linalg.solve(A.T @ A + damping ** 2 * np.eye(7), A.T @ b)
+            H = A.T @ A + damping ** 2 * np.eye(7)
+            dq = np.linalg.solve(H, A.T @ b)
+            if posture is not None:
+                null = np.eye(7) - np.linalg.solve(H, A.T @ A)
+                dq += null @ (k_posture * (posture - q))
             q = np.clip(q + dq, self.lo, self.hi)
         return q
 
@@ -312,7 +314,7 @@ class ScriptedKitchenExpert:
             self._next_task(ep, obs)
         if ep.task is not None and ep.phase < 0:     # back to the home posture between sub-tasks
             ep.q_cmd = ep.home
-            if np.max(np.abs(ep.home - q)) < HOME_TOL or ep.t_phase > 30:
+            if np.max(np.abs(ep.home - q)) < HOME_TOL or ep.t_phase > 40:
                 ep.q_cmd = None
                 ep.target, ep.R = ee.copy(), R_now.copy()
                 self._enter(ep, 0)
@@ -323,8 +325,14 @@ class ScriptedKitchenExpert:
             n = float(np.max(np.abs(dq)))
             ep.target = ee.copy()
             return self._action(obs, q + dq * min(1.0, ep.jspeed / max(n, 1e-9)), ep.grip)
-        q_goal = arm.ik(q, ep.target, ep.R, w_rot=0.6)
+        q_goal = arm.ik(q, ep.target, ep.R, w_rot=0.6, posture=self._posture(ep))
         return self._action(obs, q_goal, ep.grip)
+
+    @staticmethod
+    def _posture(ep: _Episode) -> np.ndarray:
+        """Where the arm's redundancy is pulled during Cartesian moves: the seeded branch's
+        posture for the microwave and the kettle, the home posture otherwise."""
+        return {"microwave": MICROWAVE_SEED, "kettle": KETTLE_SEED}.get(ep.task, ep.home)
 
     def _reach(self, ep: _Episode, q: np.ndarray, p: np.ndarray, R: np.ndarray, seed: np.ndarray | None = None) -> float:
         """Free-space move to the site pose (p, R): IK from `seed` (first call) or the last
