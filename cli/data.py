@@ -38,10 +38,10 @@ def progress_bars():
 def ingest(
     source: str = typer.Argument(..., help="dapg:PATH | minari:ID_OR_PATH | d4rl:PATH | lerobot:DIR | rollout:TASK"),
     name: str = typer.Option(..., "--name", help="dataset name: folder under $BRIDGER_DATASETS"),
-    policy: Optional[str] = typer.Option(None, help="for rollout: the policy, dapg:PATH"),
+    policy: Optional[str] = typer.Option(None, help="for rollout: the policy, dapg:PATH or scripted (the task's scripted expert)"),
     episodes: int = typer.Option(25, help="for rollout: episodes to collect"),
     action_noise: Optional[float] = typer.Option(
-        None, help="for rollout: Gaussian action noise sigma (default: the policy's exp(log_std); 0 = mean)"),
+        None, help="for rollout: Gaussian action noise sigma (default: the policy's exp(log_std), scripted: 0; 0 = mean)"),
     seed: int = typer.Option(0, help="for rollout: seed of episode 0 (episode k resets with seed+k)"),
     task: Optional[str] = typer.Option(None, help="registered task (e.g. adroit-door); checks dims"),
     obs_key: str = typer.Option("observation", help="for Dict observations: the key to keep"),

@@ -1,9 +1,10 @@
 """Stage `ingest`: demonstrations from a source -> $BRIDGER_DATASETS/NAME/.
 
 SOURCE is `dapg:PATH`, `minari:ID_OR_PATH`, `d4rl:PATH`, `lerobot:DIR` (a LeRobot v3.0
-dataset folder) or `rollout:TASK` (with a policy `dapg:PATH`). The dataset is built in a
-temporary folder and renamed into place; any bad input raises StageError naming the file
-and the problem, and leaves nothing behind.
+dataset folder) or `rollout:TASK` (with a policy `dapg:PATH`, or `scripted`: the task's
+scripted expert, on kitchen and adroit-door). The dataset is built in a temporary folder and
+renamed into place; any bad input raises StageError naming the file and the problem, and
+leaves nothing behind.
 """
 from __future__ import annotations
 
@@ -123,10 +124,43 @@ def _read_source(kind: str, where: str, cfg: IngestConfig, progress) -> tuple[re
     return _rollout(where, cfg, progress)
 
 
+def _scripted_policy(task: Task, seed: int):
+    """The task's scripted expert as a collect Policy, and the file that defines it."""
+    if task.name == "kitchen":
+        from pipeline.sources import kitchen_scripted as module  # noqa: PLC0415
+
+        expert = module.ScriptedKitchenExpert(seed=seed)
+    elif task.name == "adroit-door":
+        from pipeline.sources import scripted as module  # noqa: PLC0415
+
+        expert = module.ScriptedDoorExpert(seed=seed)
+    else:
+        raise StageError(f"rollout:{task.name}: --policy scripted: no scripted expert for this task "
+                         "(known: kitchen, adroit-door)")
+    return expert.policy(), Path(module.__file__)
+
+
+def _rollout_scripted(task: Task, cfg: IngestConfig, progress) -> tuple[readers.SourceData, dict]:
+    """Episodes of the task's scripted expert (mean actions unless --action-noise). Kitchen's
+    per-step reward is the number of sub-tasks completed at that step, so the reward column
+    records when each sub-task was done; `success` marks the steps with all of them done."""
+    policy, code = _scripted_policy(task, cfg.seed)
+    sigma = 0.0 if cfg.action_noise is None else float(cfg.action_noise)
+    episodes = collect(task, policy, cfg.episodes, sigma, cfg.seed, progress=progress)
+    prov = {"source": "rollout", "policy": "scripted", "code": str(code.resolve()), "sha256": sha256_file(code),
+            "task": task.name, "env_id": task.env_id, "seed": cfg.seed, "episodes": cfg.episodes,
+            "action_noise": sigma}
+    return readers.SourceData(episodes, task.env_id, info={"format": "rollout"}), prov
+
+
 def _rollout(task_name: str, cfg: IngestConfig, progress) -> tuple[readers.SourceData, dict]:
     task = _task(task_name)
+    if cfg.policy == "scripted":
+        if cfg.episodes < 1:
+            raise StageError(f"--episodes must be at least 1 (got {cfg.episodes})")
+        return _rollout_scripted(task, cfg, progress)
     if not cfg.policy or not cfg.policy.startswith("dapg:"):
-        raise StageError(f"rollout:{task_name}: --policy dapg:PATH is required "
+        raise StageError(f"rollout:{task_name}: --policy dapg:PATH or --policy scripted is required "
                          f"(got {cfg.policy!r})")
     policy_path = cfg.policy.split(":", 1)[1]
     prov = _file_provenance("rollout", policy_path)
@@ -174,6 +208,8 @@ def _manifest_inputs(prov: dict) -> dict[str, str]:
         return {rel: Path(prov["folder"]) / rel for rel in prov["files"]}
     if str(prov.get("policy", "")).startswith("dapg:"):
         return {"policy": prov["policy"].split(":", 1)[1]}
+    if prov.get("policy") == "scripted":
+        return {"policy": prov["code"]}
     return {}
 
 

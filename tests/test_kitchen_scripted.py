@@ -126,3 +126,23 @@ def test_expert_rate_over_50_seeds():
     rate, mean, done = _rate(range(50))
     assert rate >= 0.9, (rate, mean, [(s, d) for s, d in enumerate(done) if len(d) < 4])
     assert mean >= 3.8
+
+
+def test_ingest_rollout_with_the_scripted_expert(workdirs):
+    """`bridger ingest rollout:kitchen --policy scripted`: a dataset whose reward column marks
+    the step each sub-task was completed at."""
+    import json  # noqa: PLC0415
+
+    import pyarrow.parquet as pq  # noqa: PLC0415
+
+    from stages import ingest  # noqa: PLC0415
+
+    folder = ingest.run(ingest.IngestConfig(source="rollout:kitchen", name="k1", policy="scripted", episodes=1))
+    meta = json.loads((folder / "meta.json").read_text())
+    assert meta["task"] == "kitchen" and meta["num_episodes"] == 1 and meta["success_rate"] == 1.0
+    assert meta["provenance"]["policy"] == "scripted" and meta["provenance"]["action_noise"] == 0.0
+    table = pq.read_table(folder / "steps.parquet")
+    reward = np.array(table.column("reward").to_pylist())
+    assert reward.sum() == 4 and np.all(np.isin(reward, (0.0, 1.0)))
+    with pytest.raises(ingest.StageError, match="no scripted expert"):
+        ingest.run(ingest.IngestConfig(source="rollout:adroit-hammer", name="k2", policy="scripted", episodes=1))

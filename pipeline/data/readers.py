@@ -37,7 +37,7 @@ LICENSES = {
     "d4rl": "D4RL datasets: CC BY 4.0 (github.com/Farama-Foundation/D4RL)",
     "lerobot": "see the LeRobot dataset's card (its README.md on the Hugging Face Hub)",
     "rollout": "generated here by rolling out the policy; the policy's license applies "
-               "(hand_dapg policies: Apache-2.0)",
+               "(hand_dapg policies: Apache-2.0; the scripted experts: this project's)",
 }
 
 
