@@ -227,7 +227,11 @@ class _Episode:
 MICROWAVE_SEED = np.array([-1.31, -1.75, 1.98, -1.31, -1.12, 1.11, 2.81])
 # ... and one from which it reaches the kettle's handle post (gripper pitched down 0.6 - 0.9 rad)
 # and can carry the kettle to the back burner without leaving the branch (multi-start IK).
-SEEDED = ("microwave", "kettle", "light switch")   # sub-tasks approached from the home posture
+# ... and the light switch's and the slide cabinet's (IK from the reset posture; from elsewhere
+# the IK can land in branches whose joint-space route swings the arm round behind the robot)
+LIGHT_SEED = np.array([-1.24, -1.16, 1.4, -2.29, -0.09, 1.99, 1.21])
+SLIDE_SEED = np.array([-0.74, -0.45, 0.79, -1.89, -0.19, 1.57, 0.5])
+HIGH = ("light switch", "slide cabinet")   # up by the hood: one follows the other directly
 KETTLE_SEED = np.array([-0.52, -0.73, 1.88, -2.76, 0.36, 1.52, 1.13])
 
 # site-to-grasp-centre offset along the approach axis (the finger pads span -1.4 .. +3.8 cm from the site)
@@ -332,7 +336,8 @@ class ScriptedKitchenExpert:
     def _posture(ep: _Episode) -> np.ndarray:
         """Where the arm's redundancy is pulled during Cartesian moves: the seeded branch's
         posture for the microwave and the kettle, the home posture otherwise."""
-        return {"microwave": MICROWAVE_SEED, "kettle": KETTLE_SEED}.get(ep.task, ep.home)
+        return {"microwave": MICROWAVE_SEED, "kettle": KETTLE_SEED, "light switch": LIGHT_SEED,
+                "slide cabinet": SLIDE_SEED}.get(ep.task, ep.home)
 
     def _reach(self, ep: _Episode, q: np.ndarray, p: np.ndarray, R: np.ndarray, seed: np.ndarray | None = None) -> float:
         """Free-space move to the site pose (p, R): IK from `seed` (first call) or the last
@@ -366,7 +371,8 @@ class ScriptedKitchenExpert:
         todo = [n for n in ep.order if n not in ep.done]
         ep.task = todo[0] if todo else None
         ep.phase, ep.t_phase = 0, -ep.gap if ep.done else 0
-        if ep.task in SEEDED and ep.done and np.max(np.abs(ep.home - obs[:7])) > HOME_TOL:
+        direct = ep.task in HIGH and ep.done and ep.done[-1] in HIGH and ep.task != "light switch"
+        if ep.done and not direct and np.max(np.abs(ep.home - obs[:7])) > HOME_TOL:
             ep.phase = -1           # come back to the home posture first: the joint-space move to
             # the microwave's or kettle's IK branch is only known to be clear of things from there
         ep.extra = {}
@@ -506,7 +512,7 @@ class ScriptedKitchenExpert:
                 return
             ep.grip = -1.0
             p = beside(lat, 0.075) - fwd * ep.standoff + ep.jitter * np.array([0.3, 0, 0.5])
-            self._arrived(ep, self._reach(ep, obs[:7], p, R), p, R, 1)
+            self._arrived(ep, self._reach(ep, obs[:7], p, R, LIGHT_SEED), p, R, 1)
         elif ep.phase == 1:          # in beside the lever
             goal = beside(lat, 0.07)
             ep.R = R
@@ -534,7 +540,7 @@ class ScriptedKitchenExpert:
             ep.grip = -1.0
             ep.extra.setdefault("x0", bar[0])
             p = bar + np.array([-0.065, -REACH - ep.standoff, 0.0]) + ep.jitter * np.array([0.3, 0, 1.0])
-            self._arrived(ep, self._reach(ep, obs[:7], p, R), p, R, 1)
+            self._arrived(ep, self._reach(ep, obs[:7], p, R, SLIDE_SEED), p, R, 1)
         elif ep.phase == 1:
             goal = np.array([bar[0] - 0.065, bar[1] - REACH + 0.02, bar[2]])
             self._move(ep, goal, 0.6 * ep.speed)
