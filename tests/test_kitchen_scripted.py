@@ -4,8 +4,10 @@ rollouts (gymnasium-robotics 1.4.2, mujoco 3.11, CPU).
 
 Measured with `run_episode` (the expert's episode drawn from default_rng(seed)), the env's
 280-step limit, all four sub-tasks (microwave, kettle, light switch, slide cabinet):
-seeds 0..49: all four on 46 of 50 (0.92), mean 3.92 sub-tasks; seeds 50..99: 0.90, mean 3.90.
-The slow test asserts the >= 0.9 asked for on seeds 0..49.
+seeds 0..49: all four on 47 of 50 (0.94), mean 3.94 sub-tasks, mean length 236 steps;
+seeds 50..99: 46 of 50 (0.92), mean 3.92. `bridger evaluate scripted --task kitchen
+--episodes 50 --seeds 0 --obs-horizon 1 --pred-horizon 1 --action-horizon 1`: 0.94, 3.94
+sub-tasks (--seeds 1: 0.94, 3.92). The slow test asserts the >= 0.9 asked for on seeds 0..49.
 """
 from __future__ import annotations
 

@@ -4,9 +4,12 @@ on the four sub-tasks microwave, kettle, light switch and slide cabinet.
 Closed loop, from the 59-d observation alone (9 joint positions, 9 joint velocities, 21 object
 positions, 20 object velocities): the expert copies the joint and object positions into a
 private MuJoCo copy of the kitchen model, reads the handle / switch / kettle positions off it,
-moves a Cartesian end-effector target along a sub-task plan and turns it into joint goals with
-damped-least-squares IK on mj_jacSite (site "end_effector"), plus gravity compensation for the
-position servos.
+and drives the "end_effector" site with damped-least-squares IK on mj_jacSite (the arm's
+redundancy pulled towards a per-sub-task posture in the task's null space), plus gravity
+compensation (mj_rne) for the position servos. Free-space moves are straight lines in joint
+space to an IK solution seeded in a branch known to work (each sub-task after the first starts
+from a home posture near the reset one); moves near and in contact with things are Cartesian.
+No learned component.
 
 Action semantics (read off franka_env.py): the env sets each position servo's target to
 observed q + 2 a dt (a in [-1, 1], dt = 0.08 s), so the action for a joint goal q* is
@@ -14,15 +17,22 @@ observed q + 2 a dt (a in [-1, 1], dt = 0.08 s), so the action for a joint goal 
 
 Sub-task plans (world frame; the gripper's approach axis is the site's z, its closing axis y):
   microwave:     gripper facing the door, pitched down onto the vertical handle bar; grasp it,
-                 swing it along the door's arc about the hinge, let go, back off;
-  kettle:        gripper horizontal, facing the kettle; grasp the right-hand post of its handle,
-                 lift, carry it to the back-left burner, set it down, let go, back off;
+                 swing it along the door's arc about the hinge (the grip's yaw following part
+                 of the swing), let go, back off;
+  kettle:        gripper facing the kettle, pitched down; grasp the left post of its handle,
+                 lift, carry it (smooth speed profile) to the back-left burner, set it down,
+                 let go, back off;
   light switch:  closed gripper beside the switch lever, sweep it round its pivot to the left;
   slide cabinet: closed gripper beside the handle bar, push the door to the right.
-The order of the four is drawn at random per episode, and so are the speeds, approach
-offsets, pauses, how far each thing is pushed and how high the kettle is lifted, so that
-demonstrations are multi-modal. A sub-task already completed (seen in the object state) is
-skipped, so the expert may also start from a mid-episode observation.
+Each contact phase ends as soon as the observed object state is inside the env's goal test
+(with a margin). The order of the four is drawn at random per episode, and so are the speeds,
+approach offsets and tilts, pauses, the home posture, how far each thing is moved and how high
+the kettle is lifted, so that demonstrations are multi-modal. A sub-task already completed
+(seen in the object state) is skipped, so the expert may also start mid-episode.
+
+Measured (run_episode, seeds 0..49 / 50..99, the env's 280-step limit): all four sub-tasks
+on 0.94 / 0.92 of episodes, mean 3.94 / 3.92 sub-tasks, ~236 steps an episode; failures are
+mostly the kettle slipping or swinging in the one-post grasp, or a missed microwave handle.
 
 Use:
   expert = ScriptedKitchenExpert(seed=0)
@@ -221,18 +231,19 @@ class _Episode:
     extra: dict = field(default_factory=dict)
 
 
-# An arm posture from which IK reaches the microwave handle with the gripper facing it and can
-# follow the door's swing (found by IK from the reset posture; another branch of the arm's
-# solutions runs into the joint limits half-way).
+# Arm postures that pick the IK branch of each sub-task's approach (its joint-space move is
+# solved from here, and the arm's redundancy is pulled towards it during the Cartesian moves):
+# microwave: reaches the handle facing the door and can follow the door's swing (found by IK
+# from the reset posture; another branch runs into the joint limits half-way); kettle: reaches
+# its left handle post pitched down 0.6 - 0.9 rad and can carry it to the back burner without
+# leaving the branch (multi-start IK, checked along the carry); light switch, slide cabinet: IK
+# from the reset posture (from elsewhere the IK can land in branches whose joint-space route
+# swings the arm round behind the robot).
 MICROWAVE_SEED = np.array([-1.31, -1.75, 1.98, -1.31, -1.12, 1.11, 2.81])
-# ... and one from which it reaches the kettle's handle post (gripper pitched down 0.6 - 0.9 rad)
-# and can carry the kettle to the back burner without leaving the branch (multi-start IK).
-# ... and the light switch's and the slide cabinet's (IK from the reset posture; from elsewhere
-# the IK can land in branches whose joint-space route swings the arm round behind the robot)
+KETTLE_SEED = np.array([-0.52, -0.73, 1.88, -2.76, 0.36, 1.52, 1.13])
 LIGHT_SEED = np.array([-1.24, -1.16, 1.4, -2.29, -0.09, 1.99, 1.21])
 SLIDE_SEED = np.array([-0.74, -0.45, 0.79, -1.89, -0.19, 1.57, 0.5])
-HIGH = ("light switch", "slide cabinet")   # up by the hood: one follows the other directly
-KETTLE_SEED = np.array([-0.52, -0.73, 1.88, -2.76, 0.36, 1.52, 1.13])
+HIGH = ("light switch", "slide cabinet")   # up by the hood: the slide cabinet may follow the switch directly
 
 # site-to-grasp-centre offset along the approach axis (the finger pads span -1.4 .. +3.8 cm from the site)
 REACH = 0.015
@@ -334,8 +345,8 @@ class ScriptedKitchenExpert:
 
     @staticmethod
     def _posture(ep: _Episode) -> np.ndarray:
-        """Where the arm's redundancy is pulled during Cartesian moves: the seeded branch's
-        posture for the microwave and the kettle, the home posture otherwise."""
+        """Where the arm's redundancy is pulled during Cartesian moves: the sub-task's seeded
+        branch (the home posture between sub-tasks)."""
         return {"microwave": MICROWAVE_SEED, "kettle": KETTLE_SEED, "light switch": LIGHT_SEED,
                 "slide cabinet": SLIDE_SEED}.get(ep.task, ep.home)
 
@@ -373,8 +384,8 @@ class ScriptedKitchenExpert:
         ep.phase, ep.t_phase = 0, -ep.gap if ep.done else 0
         direct = ep.task in HIGH and ep.done and ep.done[-1] in HIGH and ep.task != "light switch"
         if ep.done and not direct and np.max(np.abs(ep.home - obs[:7])) > HOME_TOL:
-            ep.phase = -1           # come back to the home posture first: the joint-space move to
-            # the microwave's or kettle's IK branch is only known to be clear of things from there
+            ep.phase = -1           # back to the home posture first: the joint-space moves into
+            # the seeded IK branches are only known to be clear of things from there
         ep.extra = {}
         if ep.task is None:         # all done: hold still, gripper open
             ep.grip = 1.0
@@ -443,7 +454,7 @@ class ScriptedKitchenExpert:
                     self._finish(ep)
 
     def _kettle(self, ep: _Episode, obs: np.ndarray, ee: np.ndarray) -> None:
-        # grasp the handle's right-hand post (a vertical bar, 4.6 cm thick: the 6.4 cm handle
+        # grasp the handle's left post (a vertical bar, 4.6 cm thick: the 6.4 cm handle
         # itself leaves the 8 cm gripper no room) from the front, lift, carry, set down
         fwd = np.array([0.0, np.cos(ep.kettle_tilt), -np.sin(ep.kettle_tilt)])   # pitched down
         R = frame(fwd, np.array([1.0, 0.0, 0.0]))
