@@ -160,8 +160,8 @@ def _rollout(task_name: str, cfg: IngestConfig, progress) -> tuple[readers.Sourc
             raise StageError(f"--episodes must be at least 1 (got {cfg.episodes})")
         return _rollout_scripted(task, cfg, progress)
     if not cfg.policy or not cfg.policy.startswith("dapg:"):
-        raise StageError(f"rollout:{task_name}: --policy dapg:PATH or --policy scripted is required "
-                         f"(got {cfg.policy!r})")
+        raise StageError(f"rollout:{task_name}: --policy dapg:PATH is required, or --policy scripted "
+                         f"on kitchen and adroit-door (got {cfg.policy!r})")
     policy_path = cfg.policy.split(":", 1)[1]
     prov = _file_provenance("rollout", policy_path)
     policy = DapgPolicy.from_pickle(policy_path)
