@@ -41,7 +41,7 @@ class DataSizeConfig:
     device: str = "auto"
     threads: int | None = 1
     workers: int | None = None
-    executor: str = "local"                 # local | ray (stages/parallel.py)
+    executor: str = "local"                 # local | ray (pipeline/parallel.py)
     overwrite: bool = False
 
 

@@ -10,7 +10,7 @@ current; what each setting trains and evaluates is data, in pipeline/settings.py
                  (stages.ingest). adroit-expert: DAPG expert rollouts per task.
   2. fit-source  the CVAE on them (stages.fit_source).
   3. train       every model of the setting with the same network (stages.train), `workers`
-                 at a time in worker processes (stages/parallel.py; seeded, so the numbers do
+                 at a time in worker processes (pipeline/parallel.py; seeded, so the numbers do
                  not depend on it).
   4. evaluate    every run at each K and the bare sources at K = 0, the same seeds and
                  episodes for all (stages.evaluate); one BRIDGeR run again with a Rerun
@@ -44,7 +44,7 @@ from stages import train as train_stage
 from stages.common import StageError, atomic_dir
 from stages import jobs
 from stages.demo_data import collect_scripted, expert_policy, ingest_expert, ingest_human
-from stages.parallel import EXECUTORS, Job, default_workers, run_jobs
+from pipeline.parallel import EXECUTORS, Job, default_workers, run_jobs
 
 # (description, total) -> set_done(n): how a stage shows progress
 Start = Callable[[str, "int | None"], Callable[[int], None]]
@@ -76,7 +76,7 @@ class DemoConfig:
     # None: all of them. Runs get the size in their names; the dataset is shared.
     data_size: str | None = None
     # where the independent stages run: "local" (worker processes on this machine) or "ray"
-    # (Ray tasks; RAY_ADDRESS names a cluster, stages/parallel.py); no number depends on it
+    # (Ray tasks; RAY_ADDRESS names a cluster, pipeline/parallel.py); no number depends on it
     executor: str = "local"
     steps: tuple[int, ...] | None = None    # K evaluated [default: the budget's]
     models: tuple[str, ...] | None = None   # which of the setting's columns (Model.key) [default: all]

@@ -24,6 +24,7 @@ from pipeline.data.dataset import build_meta, write_dataset
 from pipeline.data.steps import DataError, Steps
 from pipeline.envs.registry import TASKS, Task, get_task, task_for_env_id
 from pipeline.sources.dapg import DapgPolicy
+from pipeline.sources.scripted_source import scripted_policy
 from stages.common import StageError, atomic_dir
 from pipeline.store import check_name, datasets_dir, output_lock
 from pipeline.manifest import make_manifest, sha256_file, write_json
@@ -124,27 +125,11 @@ def _read_source(kind: str, where: str, cfg: IngestConfig, progress) -> tuple[re
     return _rollout(where, cfg, progress)
 
 
-def _scripted_policy(task: Task, seed: int):
-    """The task's scripted expert as a collect Policy, and the file that defines it."""
-    if task.name == "kitchen":
-        from pipeline.sources import kitchen_scripted as module  # noqa: PLC0415
-
-        expert = module.ScriptedKitchenExpert(seed=seed)
-    elif task.name == "adroit-door":
-        from pipeline.sources import scripted as module  # noqa: PLC0415
-
-        expert = module.ScriptedDoorExpert(seed=seed)
-    else:
-        raise StageError(f"rollout:{task.name}: --policy scripted: no scripted expert for this task "
-                         "(known: kitchen, adroit-door)")
-    return expert.policy(), Path(module.__file__)
-
-
 def _rollout_scripted(task: Task, cfg: IngestConfig, progress) -> tuple[readers.SourceData, dict]:
     """Episodes of the task's scripted expert (mean actions unless --action-noise). Kitchen's
     per-step reward is the number of sub-tasks completed at that step, so the reward column
     records when each sub-task was done; `success` marks the steps with all of them done."""
-    policy, code = _scripted_policy(task, cfg.seed)
+    policy, code = scripted_policy(task.name, cfg.seed)
     sigma = 0.0 if cfg.action_noise is None else float(cfg.action_noise)
     episodes = collect(task, policy, cfg.episodes, sigma, cfg.seed, progress=progress)
     prov = {"source": "rollout", "policy": "scripted", "code": str(code.resolve()), "sha256": sha256_file(code),
@@ -155,9 +140,9 @@ def _rollout_scripted(task: Task, cfg: IngestConfig, progress) -> tuple[readers.
 
 def _rollout(task_name: str, cfg: IngestConfig, progress) -> tuple[readers.SourceData, dict]:
     task = _task(task_name)
+    if cfg.episodes < 1:
+        raise StageError(f"--episodes must be at least 1 (got {cfg.episodes})")
     if cfg.policy == "scripted":
-        if cfg.episodes < 1:
-            raise StageError(f"--episodes must be at least 1 (got {cfg.episodes})")
         return _rollout_scripted(task, cfg, progress)
     if not cfg.policy or not cfg.policy.startswith("dapg:"):
         raise StageError(f"rollout:{task_name}: --policy dapg:PATH is required, or --policy scripted "
@@ -168,8 +153,6 @@ def _rollout(task_name: str, cfg: IngestConfig, progress) -> tuple[readers.Sourc
     if (policy.obs_dim, policy.action_dim) != (task.obs_dim, task.action_dim):
         raise StageError(f"{policy_path}: policy maps {policy.obs_dim} -> {policy.action_dim} "
                          f"dims; task {task.name} needs {task.obs_dim} -> {task.action_dim}")
-    if cfg.episodes < 1:
-        raise StageError(f"--episodes must be at least 1 (got {cfg.episodes})")
     sigma = np.exp(policy.log_std) if cfg.action_noise is None else float(cfg.action_noise)
     episodes = collect(task, policy.mean, cfg.episodes, sigma, cfg.seed, progress=progress)
     prov.update(policy=f"dapg:{prov.pop('path')}", task=task.name, env_id=task.env_id,

@@ -1,4 +1,4 @@
-"""Stages as jobs for stages/parallel.py: one training or one evaluation, run in a worker
+"""Stages as jobs for pipeline/parallel.py: one training or one evaluation, run in a worker
 process or inline, and the bookkeeping the settings that run many of them share (the demo,
 the grasp study): one progress bar for all, what was skipped, how long each took."""
 from __future__ import annotations
@@ -12,14 +12,14 @@ from typing import Callable
 from pipeline.store import threads
 from stages import evaluate as evaluate_stage
 from stages import train as train_stage
-from stages.parallel import Job, run_jobs
+from pipeline.parallel import Job, run_jobs
 
 Start = Callable[[str, "int | None"], Callable[[int], None]]   # (description, total) -> set_done(n)
 Log = Callable[[str], None]
 
 
 def train_job(tcfg: train_stage.TrainRunConfig, progress) -> dict:
-    """One training, in a worker process (stages.parallel) or inline."""
+    """One training, in a worker process (pipeline.parallel) or inline."""
     t0 = time.perf_counter()
     with threads(tcfg.threads):
         outcome = train_stage.train_and_save(replace(tcfg, overwrite=True),

@@ -110,43 +110,33 @@ def _bad(option: str, value, accepted: str) -> StageError:
     return StageError(f"{option}: {value!r} is not valid; accepted: {accepted}")
 
 
+def _distinct(option: str, values, ok, accepted: str) -> None:
+    """A non-empty comma list of distinct values, each `ok`."""
+    if not values:
+        raise _bad(option, "", f"a comma list of {accepted}")
+    for v in values:
+        if not ok(v):
+            raise _bad(option, v, accepted)
+    if len(set(values)) != len(values):
+        raise StageError(f"{option}: repeated values in {','.join(map(str, values))}")
+
+
 def validate(cfg: ToyConfig) -> list[str]:
     """Raise StageError on a bad option (before any work); return notes on skipped cells."""
-    def check_names(option: str, values, allowed):
-        if not values:
-            raise _bad(option, "", f"a comma list of {', '.join(allowed)}")
-        for v in values:
-            if v not in allowed:
-                raise _bad(option, v, ", ".join(allowed))
-        if len(set(values)) != len(values):
-            raise StageError(f"{option}: repeated values in {','.join(map(str, values))}")
-
-    check_names("--targets", cfg.targets, TARGETS)
-    check_names("--sources", cfg.sources, SOURCES)
-    check_names("--interpolants", cfg.interpolants, INTERPOLANTS)
+    for option, values, allowed in (("--targets", cfg.targets, TARGETS), ("--sources", cfg.sources, SOURCES),
+                                    ("--interpolants", cfg.interpolants, INTERPOLANTS)):
+        _distinct(option, values, allowed.__contains__, ", ".join(allowed))
     if cfg.sampler not in SAMPLERS:
         raise _bad("--sampler", cfg.sampler, ", ".join(SAMPLERS))
     if cfg.velocity not in VELOCITIES or (cfg.velocity == "standard" and cfg.sampler == "jump"):
         raise _bad("--velocity", cfg.velocity, ", ".join(v for v in VELOCITIES
                                                          if v != "standard" or cfg.sampler != "jump"))
-    if not cfg.gamma_scales:
-        raise _bad("--gamma-scales", "", "a comma list of numbers d > 0")
-    for d in cfg.gamma_scales:
-        if not (isinstance(d, (int, float)) and math.isfinite(d) and d > 0):
-            raise _bad("--gamma-scales", d, "numbers d > 0")
-    if len(set(cfg.gamma_scales)) != len(cfg.gamma_scales):
-        raise StageError("--gamma-scales: repeated values")
+    _distinct("--gamma-scales", cfg.gamma_scales,
+              lambda d: isinstance(d, (int, float)) and math.isfinite(d) and d > 0, "numbers d > 0")
     if not (math.isfinite(cfg.eps_scale) and cfg.eps_scale >= 0):
         raise _bad("--eps-scale", cfg.eps_scale, "a number c >= 0")
-    if not cfg.steps:
-        raise _bad("--steps", "", "a comma list of integers K >= 1")
-    for k in cfg.steps:
-        if not (isinstance(k, int) and k >= 1):
-            raise _bad("--steps", k, "integers K >= 1")
-    if len(set(cfg.steps)) != len(cfg.steps):
-        raise StageError("--steps: repeated values")
-    if not cfg.seeds or len(set(cfg.seeds)) != len(cfg.seeds) or any(s < 0 for s in cfg.seeds):
-        raise _bad("--seeds", ",".join(map(str, cfg.seeds)), "distinct integers >= 0")
+    _distinct("--steps", cfg.steps, lambda k: isinstance(k, int) and k >= 1, "integers K >= 1")
+    _distinct("--seeds", cfg.seeds, lambda v: isinstance(v, int) and v >= 0, "distinct integers >= 0")
     for option, value, lo in (("--train-steps", cfg.train_steps, 1), ("--n-samples", cfg.n_samples, 2),
                               ("--hidden", cfg.hidden, 1), ("--batch-size", cfg.batch_size, 1),
                               ("--threads", cfg.threads, 1), ("--fig-steps", cfg.fig_steps, 1),

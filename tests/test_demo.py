@@ -163,7 +163,7 @@ def test_adroit_expert_bad_input_exits_2(workdirs, args, message):
 @pytest.mark.slow
 def test_tiny_demo_gives_the_same_numbers_one_or_two_at_a_time(tmp_path, monkeypatch):
     """The trainings and evaluations are seeded functions of their configs, so running them
-    two at a time in worker processes (stages/parallel.py) changes no number."""
+    two at a time in worker processes (pipeline/parallel.py) changes no number."""
     stats = {}
     for workers in (1, 2):
         root = tmp_path / f"w{workers}"
@@ -192,7 +192,7 @@ def test_tiny_demo_on_ray_equals_local_and_then_skips(tmp_path, monkeypatch):
     Ray run skips every stage (the manifests are the truth, whichever executor wrote them)."""
     pytest.importorskip("ray", reason="the optional extra .[ray] (make install installs it)")
     import ray
-    from stages.parallel import ray_init
+    from pipeline.parallel import ray_init
     monkeypatch.delenv("RAY_ADDRESS", raising=False)
     runs, stats = {}, {}
     for executor in ("local", "ray"):

@@ -20,12 +20,14 @@ per call, so evaluate it with action_horizon 1 (the entries after it repeat the 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
 import torch
 from torch import Tensor
 
+from pipeline.errors import UserError
 from pipeline.sources.base import SourceContext
 
 MAX_EPISODES = 512      # episodes kept (oldest dropped first)
@@ -63,6 +65,25 @@ def _door() -> _Adapter:
 
 
 EXPERTS: dict[str, Callable[[], _Adapter]] = {"kitchen": _kitchen, "adroit-door": _door}
+
+
+class NoScriptedExpert(UserError):
+    pass
+
+
+def scripted_policy(task: str, seed: int):
+    """The task's scripted expert as a batched collect policy (obs (B, O) -> actions (B, A)),
+    and the file that defines it (a manifest input of the data it makes)."""
+    if task == "kitchen":
+        from pipeline.sources import kitchen_scripted as module  # noqa: PLC0415
+        expert = module.ScriptedKitchenExpert(seed=seed)
+    elif task == "adroit-door":
+        from pipeline.sources import scripted as module  # noqa: PLC0415
+        expert = module.ScriptedDoorExpert(seed=seed)
+    else:
+        raise NoScriptedExpert(f"rollout:{task}: --policy scripted: no scripted expert for this task "
+                               f"(known: {', '.join(sorted(EXPERTS))})")
+    return expert.policy(), Path(module.__file__)
 
 
 class _Row:

@@ -1,4 +1,4 @@
-"""Independent stages side by side in worker processes, each with its own torch thread
+"""Independent jobs (the stages of a grid) side by side in worker processes, each with its own torch thread
 budget, so that a 2-core machine trains two models at once instead of idling one core.
 
     results = run_jobs([Job("train a", fn, (cfg_a,)), Job("train b", fn, (cfg_b,))], workers=2,
