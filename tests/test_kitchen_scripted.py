@@ -16,6 +16,7 @@ import pytest
 import torch
 
 from pipeline.data.collect import collect
+from pipeline.errors import UserError
 from pipeline.data.normalize import MinMax, Normalizer
 from pipeline.data.windows import WindowSpec
 from pipeline.envs.registry import get_task
@@ -146,5 +147,5 @@ def test_ingest_rollout_with_the_scripted_expert(workdirs):
     table = pq.read_table(folder / "steps.parquet")
     reward = np.array(table.column("reward").to_pylist())
     assert reward.sum() == 4 and np.all(np.isin(reward, (0.0, 1.0)))
-    with pytest.raises(ingest.StageError, match="no scripted expert"):
+    with pytest.raises(UserError, match="no scripted expert"):
         ingest.run(ingest.IngestConfig(source="rollout:adroit-hammer", name="k2", policy="scripted", episodes=1))
