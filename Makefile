@@ -49,7 +49,7 @@ bench: $(STAMP)
 clean:
 	rm -rf $(VENV) *.egg-info
 
-.PHONY: demo-door paper-door-human paper-adroit-expert paper-grasp paper-datasize
+.PHONY: demo-door paper-door-human paper-adroit-expert paper-grasp paper-datasize paper-kitchen
 demo-door: demo
 
 # The paper's Table I setting: the 25 DAPG human door demos; BRIDGeR (CVAE, heuristic,
@@ -69,6 +69,11 @@ POLICIES ?= ../shared/data/adroit/dapg_policies
 # 2,500 / 5,000 windows of the human demos, K = 80 (stages/datasize.py).
 paper-datasize: $(STAMP)
 	$(BRIDGER) datasize --demos $(DEMOS) --budget $(BUDGET) --out runs/paper-datasize-$(BUDGET) --executor $(EXECUTOR)
+
+# Table I's Kitchen row on the scripted Franka Kitchen expert's demonstrations: BRIDGeR (CVAE
+# Power3 and Linear, Gaussian), residual (CVAE), DDIM; sub-tasks completed at K = 5, 20, 80.
+paper-kitchen: $(STAMP)
+	$(BRIDGER) demo --setting kitchen --budget $(BUDGET) --out runs/paper-kitchen-$(BUDGET) --executor $(EXECUTOR)
 
 paper-adroit-expert: $(STAMP)
 	$(BRIDGER) demo --setting adroit-expert --policies $(POLICIES) --budget $(BUDGET) --out runs/paper-adroit-expert-$(BUDGET) --executor $(EXECUTOR)

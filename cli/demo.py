@@ -44,7 +44,8 @@ def demo(
                                                 "2 cores) | paper (door-human, adroit-expert; hours)"),
     setting: str = typer.Option("door-scripted", help="door-scripted (the embedded scripted expert, nothing "
                                                        "downloaded) | door-human (the DAPG human demos, --demos) "
-                                                       "| adroit-expert (DAPG expert rollouts, --policies)"),
+                                                       "| adroit-expert (DAPG expert rollouts, --policies) "
+                                                       "| kitchen (the scripted Franka Kitchen expert)"),
     demos: Optional[str] = typer.Option(None, help="door-human: the DAPG demonstrations pickle"),
     policies: Optional[str] = typer.Option(None, help="adroit-expert: folder of the DAPG expert policies "
                                                       "(door-v0.pickle, hammer-v0.pickle, ...)"),

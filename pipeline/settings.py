@@ -18,7 +18,8 @@ class SettingError(UserError):
     """An option that names no part of a setting (exit 2 from the CLI)."""
 
 TASK = "adroit-door"
-SETTINGS = ("door-scripted", "door-human", "adroit-expert")
+SETTINGS = ("door-scripted", "door-human", "adroit-expert", "kitchen")
+SETTING_TASK = {"kitchen": "kitchen"}    # the one task of a setting other than door (adroit-expert: --tasks)
 EXPERT_TASKS = ("adroit-door", "adroit-hammer", "adroit-pen", "adroit-relocate")
 HEURISTIC_TASKS = ("adroit-door", "adroit-hammer")   # pipeline/sources/heuristic.py
 COLLECT_SEED = 1_000_000           # reset seed of the first demonstration episode
@@ -91,6 +92,17 @@ BUDGETS: dict[str, dict[str, Budget]] = {
                         steps=(5, 20, 80), episodes=100, seeds=(0, 1, 2), envs=25, down_dims=(256, 512, 1024),
                         cvae_hidden=1024, lr=1e-4),
     },
+    # kitchen: `demos` episodes of the scripted Kitchen expert (pipeline/sources/kitchen_scripted.py,
+    # all four sub-tasks in about 0.94 of them), every episode kept; the paper's window 2 / 16 / 8
+    "kitchen": {
+        "tiny": Budget(demos=2, cvae_steps=20, train_steps=20, batch_size=32, warmup_steps=5, steps=(5, 20),
+                       episodes=2, seeds=(0,), envs=2, rerun_episodes=1, net="mlp", hidden=64),
+        "default": Budget(demos=100, cvae_steps=6000, steps=(5, 20, 80), episodes=20, seeds=(0, 1, 2), envs=20,
+                          **DEFAULT_NET),
+        "paper": Budget(demos=300, cvae_steps=10000, train_steps=50000, batch_size=256, warmup_steps=500,
+                        steps=(5, 20, 80), episodes=100, seeds=(0, 1, 2), envs=25, down_dims=(256, 512, 1024),
+                        cvae_hidden=1024, lr=1e-4),
+    },
 }
 
 
@@ -146,8 +158,12 @@ MODELS = {
                    Model("residual", "heuristic"), Model("ddim", None)),
     "adroit-expert": (Model("bridger", "cvae"), Model("bridger", "heuristic"), Model("bridger", "gaussian"),
                       Model("bridger", "cvae", "linear"), Model("residual", "cvae"), Model("ddim", None)),
+    # the paper's Kitchen columns (a CVAE source only), Table I
+    "kitchen": (Model("bridger", "cvae"), Model("bridger", "cvae", "linear"), Model("bridger", "gaussian"),
+                Model("residual", "cvae"), Model("ddim", None)),
 }
 BARE_SOURCES = {setting: ("cvae", "heuristic", "gaussian") for setting in SETTINGS}
+BARE_SOURCES["kitchen"] = ("cvae", "gaussian")
 BARE_SOURCES["door-scripted"] += ("cvae" + SPREAD, "heuristic" + SPREAD)
 
 

@@ -32,7 +32,8 @@ from pipeline.analysis.tables import load as load_evaluations
 from pipeline.bridge.ddim import DDIMConfig
 from pipeline.bridge.policy import PolicyConfig
 from pipeline.manifest import make_manifest, manifest_is_current, write_json
-from pipeline.settings import (BARE_SOURCES, BUDGETS, EXPERT_TASKS, HEURISTIC_TASKS, SETTINGS, TASK, Budget, Model,
+from pipeline.settings import (BARE_SOURCES, BUDGETS, EXPERT_TASKS, HEURISTIC_TASKS, SETTING_TASK, SETTINGS, TASK,
+                               Budget, Model,
                                data_windows, is_heuristic, select_models, slug, source_ref)
 from pipeline.store import runs_dir
 from pipeline.store import device as resolve_device
@@ -43,7 +44,7 @@ from stages import report as report_stage
 from stages import train as train_stage
 from stages.common import StageError, atomic_dir
 from stages import jobs
-from stages.demo_data import collect_scripted, expert_policy, ingest_expert, ingest_human
+from stages.demo_data import expert_policy, make_data
 from pipeline.parallel import EXECUTORS, Job, default_workers, run_jobs
 
 # (description, total) -> set_done(n): how a stage shows progress
@@ -100,7 +101,7 @@ def _quiet_start(_desc, _total):
 
 def tasks_of(cfg: DemoConfig) -> tuple[str, ...]:
     if cfg.setting != "adroit-expert":
-        return (TASK,)
+        return (SETTING_TASK.get(cfg.setting, TASK),)
     bad = [t for t in cfg.tasks if t not in EXPERT_TASKS]
     if bad or not cfg.tasks:
         raise StageError(f"--tasks: {bad[0] if bad else 'none given'}; expected some of {', '.join(EXPERT_TASKS)}")
@@ -217,15 +218,9 @@ def run(cfg: DemoConfig, log: Log | None = None, start: Start | None = None) -> 
         per_task = "" if cfg.setting != "adroit-expert" else f"-{task.removeprefix('adroit-')}"
         dprefix, tprefix = data_prefix_of(cfg) + per_task, prefix + per_task
         # 1. data
-        if cfg.setting == "door-scripted":
-            dataset, skipped["collect"] = timed("collect", collect_scripted, dprefix, b, cfg.overwrite, log, start)
-        elif cfg.setting == "door-human":
-            dataset, skipped["ingest"] = timed("ingest", ingest_human, dprefix, cfg.demos, cfg.overwrite, log,
-                                               start)
-        else:
-            label = f"ingest {task}"
-            dataset, skipped[label] = timed(label, ingest_expert, dprefix, task, expert_policy(cfg.policies, task),
-                                            b, cfg.overwrite, log, start)
+        t_data = time.perf_counter()
+        label, dataset, skipped[label] = make_data(cfg, task, dprefix, b, log, start)
+        walls[label] = time.perf_counter() - t_data
         data_meta = json.loads((dataset / "meta.json").read_text())
         # 2. the CVAE
         cvae_name = f"{tprefix}-cvae"

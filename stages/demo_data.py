@@ -114,6 +114,30 @@ def ingest_expert(name: str, task: str, policy: Path, b: Budget, overwrite: bool
                    start)
 
 
+def ingest_scripted(name: str, task: str, b: Budget, overwrite: bool, log: Log, start: Start) -> tuple[Path, bool]:
+    """`demos` episodes of the task's scripted expert (pipeline/sources/scripted_source.py: the
+    Kitchen expert), every episode kept, as dataset `name`."""
+    from pipeline.sources.scripted_source import scripted_policy  # noqa: PLC0415
+
+    _, code = scripted_policy(task, 0)
+    cfg = ingest_stage.IngestConfig(source=f"rollout:{task}", name=name, task=task, policy="scripted",
+                                    episodes=b.demos, seed=COLLECT_SEED)
+    return _ingest(cfg, {"expert": code.resolve()}, f"{b.demos} episodes of the scripted {task} expert",
+                   overwrite, log, start)
+
+
+def make_data(cfg, task: str, name: str, b: Budget, log: Log, start: Start) -> tuple[str, Path, bool]:
+    """The setting's demonstrations for `task` as dataset `name`: (stage label, folder, skipped)."""
+    if cfg.setting == "door-scripted":
+        return ("collect", *collect_scripted(name, b, cfg.overwrite, log, start))
+    if cfg.setting == "door-human":
+        return ("ingest", *ingest_human(name, cfg.demos, cfg.overwrite, log, start))
+    if cfg.setting == "kitchen":
+        return ("ingest", *ingest_scripted(name, task, b, cfg.overwrite, log, start))
+    return (f"ingest {task}", *ingest_expert(name, task, expert_policy(cfg.policies, task), b, cfg.overwrite,
+                                             log, start))
+
+
 def _counter(set_done: Callable[[int], None]) -> Callable[[int], None]:
     done = [0]
 

@@ -264,3 +264,25 @@ def test_data_size_bad_input_exits_2(workdirs, args, message):
     res = CliRunner().invoke(load_commands(), [*args, "--budget", "tiny"])
     assert res.exit_code == 2, res.output
     assert message in res.output
+
+
+@pytest.mark.slow
+def test_tiny_kitchen_demo_reports_subtasks_beside_the_paper(workdirs):
+    """`--setting kitchen`: the scripted Kitchen expert's episodes, the paper's Kitchen columns,
+    cells that are the mean number of sub-tasks completed (from the episodes), the paper's
+    Kitchen numbers beside them."""
+    _, runs = workdirs
+    out = runs / "kitchen"
+    res = CliRunner().invoke(load_commands(), ["demo", "--setting", "kitchen", "--budget", "tiny", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    table = (out / "report" / "table.md").read_text()
+    assert "## kitchen (sub-tasks)" in table and "(paper 1.96 ± 0.03)" in table
+    labels, cells = _table(re.sub(r" \(paper [^)]*\)", "", table))
+    assert set(labels) == {"BRIDGeR / CVAE / Power3", "BRIDGeR / CVAE / Linear", "BRIDGeR / Gaussian / Power3",
+                           "Residual / CVAE", "DDIM"}
+    ddim = pl.read_parquet(runs / "demo-kitchen-tiny-ddim" / "eval" / "episodes.parquet")
+    for k in (5, 20):
+        per_seed = ddim.filter(pl.col("steps") == k).group_by("seed").agg(pl.col("subtasks").mean())["subtasks"]
+        assert cells[("DDIM", k)][0] == pytest.approx(float(per_seed.mean()), abs=0.005)
+    meta = json.loads((runs.parent / "datasets" / "demo-kitchen-tiny" / "meta.json").read_text())
+    assert meta["num_episodes"] == 2 and meta["provenance"]["policy"] == "scripted" and meta["task"] == "kitchen"

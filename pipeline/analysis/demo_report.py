@@ -146,6 +146,13 @@ def facts(cfg, b, metas: dict[str, tuple[dict, Path, dict]], params: dict,
             data_lines.append(f"Demonstrations: the DAPG human demos {prov.get('path')}, "
                               f"{data_meta.get('num_episodes')} episodes, {data_meta.get('num_steps')} steps, "
                               f"dataset {dataset}.")
+        elif cfg.setting == "kitchen":
+            rate = data_meta.get("success_rate")
+            data_lines.append(f"Demonstrations: {data_meta.get('num_episodes')} episodes of the scripted Franka "
+                              f"Kitchen expert, every episode kept (all four sub-tasks in "
+                              f"{rate if rate is None else f'{rate:.2f}'} of them), {data_meta.get('num_steps')} "
+                              f"steps, dataset {dataset}; the paper's numbers beside ours are from D4RL "
+                              f"kitchen-mixed, other data.")
         else:
             rate = data_meta.get("success_rate")
             data_lines.append(f"{task}: {data_meta.get('num_episodes')} rollouts of the DAPG expert "
