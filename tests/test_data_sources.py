@@ -198,3 +198,75 @@ def test_view_finds_a_runs_recording_or_says_there_is_none(workdirs, monkeypatch
     (runs / "empty").mkdir()
     res = invoke("view", "empty")
     assert res.exit_code == 2 and "no Rerun recording" in res.output, res.output
+
+
+KITCHEN_GOALS = {"microwave": 1, "kettle": 7, "light switch": 2, "slide cabinet": 1}
+
+
+def write_kitchen_mixed(root: Path, lengths=(6, 4)) -> Path:
+    """D4RL/kitchen/mixed-v2 as Minari 0.5 stores it: Dict observations with `observation`
+    (59 float64) and the goal dicts `achieved_goal` / `desired_goal` keyed by sub-task, each a
+    group of per-task arrays; 9-d float32 actions; FrankaKitchen-v1's env spec."""
+    data = root / "D4RL" / "kitchen" / "mixed-v2" / "data"
+    data.mkdir(parents=True)
+    goal_space = {"type": "Dict", "subspaces": {k: _box((n,)) for k, n in KITCHEN_GOALS.items()}}
+    obs_space = {"type": "Dict", "subspaces": {"achieved_goal": goal_space, "desired_goal": goal_space,
+                                               "observation": _box((59,))}}
+    (data / "metadata.json").write_text(json.dumps({
+        "dataset_id": "D4RL/kitchen/mixed-v2", "total_episodes": len(lengths), "total_steps": sum(lengths),
+        "data_format": "hdf5", "minari_version": "0.5.4", "algorithm_name": "Human",
+        "author": ["Abhishek Gupta", "Vikash Kumar", "Corey Lynch", "Sergey Levine", "Karol Hausman"],
+        "observation_space": json.dumps(obs_space), "action_space": json.dumps(_box((9,), "float32")),
+        "env_spec": EnvSpec("FrankaKitchen-v1", max_episode_steps=450, entry_point="gymnasium_robotics:KitchenEnv",
+                            kwargs={"tasks_to_complete": list(KITCHEN_GOALS)}).to_json(),
+    }))
+    rng = np.random.default_rng(7)
+    episodes = []
+    with h5py.File(data / "main_data.hdf5", "w", track_order=True) as f:
+        for i, n in enumerate(lengths):
+            g = f.create_group(f"episode_{i}")
+            g.attrs.update({"id": i, "total_steps": n})
+            obs = rng.normal(size=(n + 1, 59))
+            o = g.create_group("observations")
+            o.create_dataset("observation", data=obs)
+            for key in ("achieved_goal", "desired_goal"):
+                sub = o.create_group(key)
+                for task, width in KITCHEN_GOALS.items():
+                    sub.create_dataset(task, data=rng.normal(size=(n + 1, width)))
+            act = rng.uniform(-1, 1, (n, 9)).astype(np.float32)
+            g.create_dataset("actions", data=act)
+            g.create_dataset("rewards", data=rng.integers(0, 2, n).astype(np.float64))
+            g.create_dataset("terminations", data=np.zeros(n, bool))
+            g.create_dataset("truncations", data=np.arange(n) == n - 1)
+            g.create_group("infos")
+            episodes.append((obs, act))
+    return data, episodes
+
+
+@pytest.mark.parametrize("use_package", [True, False])
+def test_kitchen_mixed_minari_layout_ingests_as_the_kitchen_task(tmp_path, workdirs, monkeypatch, use_package):
+    """`bridger ingest minari:D4RL/kitchen/mixed-v2` from a local Minari folder: minari itself
+    opens the file; the ingested dataset is the kitchen task (59 / 9 dims checked), keeps the
+    Dict's `observation` and drops the goal dicts, and has no success labels (kitchen-mixed
+    records none)."""
+    import minari
+
+    import pipeline.data.readers as readers
+    monkeypatch.setattr(readers, "_have_minari", lambda: use_package)
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    _, episodes = write_kitchen_mixed(tmp_path / "minari")
+    loaded = minari.load_dataset("D4RL/kitchen/mixed-v2")
+    first = next(loaded.iterate_episodes())
+    assert set(first.observations) == {"observation", "achieved_goal", "desired_goal"}
+    assert set(first.observations["desired_goal"]) == set(KITCHEN_GOALS)
+    res = invoke("ingest", "minari:D4RL/kitchen/mixed-v2", "--name", "kitchen-mixed", "--task", "kitchen")
+    assert res.exit_code == 0, res.output
+    folder = workdirs[0] / "kitchen-mixed"
+    steps, meta = load_steps(folder), load_meta(folder)
+    assert meta["task"] == "kitchen" and meta["env_id"] == "FrankaKitchen-v1"
+    assert (meta["obs_dim"], meta["action_dim"], meta["num_episodes"]) == (59, 9, 2)
+    for (s, e), (obs, act) in zip(steps.episode_bounds(), episodes):
+        np.testing.assert_array_equal(steps.observation[s:e], obs[:-1].astype(np.float32))
+        np.testing.assert_array_equal(steps.action[s:e], act)
+    assert meta["success_labels"] is False
+    assert meta["provenance"]["minari"]["algorithm_name"] == "Human"
