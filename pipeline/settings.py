@@ -27,7 +27,9 @@ EXPERT_FILES = ("pipeline/sources/scripted.py", "pipeline/sources/_adroit.py")
 # The paper's Adroit data sizes (§V-B, App. D): small / medium / large = 1,250 / 2,500 / 5,000
 # "sequences", which we read as training windows (one observation window and the action chunk
 # that follows it: what one training example is), drawn evenly over the data (windows.spread_choice).
+# Franka Kitchen's: 16,000 / 32,000 / 64,000 (KITCHEN_DATA_SIZES).
 DATA_SIZES = {"small": 1250, "medium": 2500, "large": 5000}
+KITCHEN_DATA_SIZES = {"small": 16000, "medium": 32000, "large": 64000}
 
 
 
@@ -188,12 +190,14 @@ def select_models(setting: str, task: str, keys: tuple[str, ...] | None) -> tupl
     return tuple(m for m in models if m.key in keys)
 
 
-def data_windows(size: str | None) -> int | None:
-    """Training windows for --data-size: small | medium | large (DATA_SIZES) or a number; None: all."""
+def data_windows(size: str | None, setting: str | None = None) -> int | None:
+    """Training windows for --data-size: small | medium | large (the paper's sizes for the
+    setting's domain: DATA_SIZES, Kitchen's KITCHEN_DATA_SIZES) or a number; None: all."""
+    sizes = KITCHEN_DATA_SIZES if setting == "kitchen" else DATA_SIZES
     if size is None:
         return None
-    if size in DATA_SIZES:
-        return DATA_SIZES[size]
+    if size in sizes:
+        return sizes[size]
     if not size.isdigit() or int(size) < 1:
         raise SettingError(f"--data-size {size!r}: expected {' | '.join(DATA_SIZES)} or a number of windows")
     return int(size)

@@ -124,7 +124,7 @@ def budget_of(cfg: DemoConfig) -> Budget:
 
 def windows_of(cfg: DemoConfig) -> int | None:
     """The number of training windows --data-size asks for (None: all)."""
-    return data_windows(cfg.data_size)
+    return data_windows(cfg.data_size, cfg.setting)
 
 
 def models_of(cfg: DemoConfig, task: str) -> tuple[Model, ...]:

@@ -160,7 +160,7 @@ def facts(cfg, b, metas: dict[str, tuple[dict, Path, dict]], params: dict,
                               f"{rate if rate is None else f'{rate:.2f}'}), {data_meta.get('num_steps')} steps, "
                               f"dataset {dataset}.")
     if cfg.data_size is not None:
-        data_lines.append(f"Data size {cfg.data_size}: the CVAE and every model trained on {data_windows(cfg.data_size)} "
+        data_lines.append(f"Data size {cfg.data_size}: the CVAE and every model trained on {data_windows(cfg.data_size, cfg.setting)} "
                           f"windows of the data, spread evenly over it (seeded).")
     load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
     lines = [
