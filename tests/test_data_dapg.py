@@ -55,6 +55,31 @@ def test_door_demos_in_both_files(door_dataset):
     np.testing.assert_allclose(meta["stats"]["action"]["min"], want_act.min(0), rtol=0, atol=0)
 
 
+def test_mcap_carries_the_key_points_in_a_foxglove_schema(door_dataset):
+    """/scene/keypoints: one foxglove.PointCloud a step (schema from foxglove-schemas-protobuf),
+    decoded with that package's own class: the palm and handle positions of the observation."""
+    from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+    from mcap.reader import make_reader
+
+    folder, _ = door_dataset
+    steps, meta = load_steps(folder), load_meta(folder)
+    clouds = []
+    with open(folder / "episodes.mcap", "rb") as f:
+        reader = make_reader(f)
+        channel = next(c for c in reader.get_summary().channels.values() if c.topic == "/scene/keypoints")
+        assert channel.metadata == {"frame": "world", "points": "palm,handle"}
+        for schema, ch, message in reader.iter_messages(topics=["/scene/keypoints"], log_time_order=True):
+            assert schema.name == "foxglove.PointCloud" and schema.encoding == "protobuf"
+            clouds.append(PointCloud.FromString(message.data))
+    assert len(clouds) == len(steps)
+    names = meta["obs_names"]
+    cols = [names.index(f"{p}_{a}") for p in ("palm", "handle") for a in "xyz"]
+    for r in (0, 1234, len(steps) - 1):
+        c = clouds[r]
+        assert c.frame_id == "world" and c.point_stride == 12 and [f.name for f in c.fields] == ["x", "y", "z"]
+        np.testing.assert_array_equal(np.frombuffer(c.data, "<f4"), steps.observation[r, cols])
+
+
 def test_rerun_checks_and_decodes_the_mcap(door_dataset, tmp_path):
     folder, _ = door_dataset
     mcap = folder / "episodes.mcap"

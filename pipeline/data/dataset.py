@@ -45,7 +45,8 @@ def write_dataset(folder: str | Path, steps: Steps, meta: dict,
                   progress: Callable[[int], None] | None = None) -> None:
     """Write the three files into `folder` (which must exist)."""
     folder = Path(folder)
-    write_mcap(folder / MCAP_FILE, steps, meta["fps"], description_for(meta), progress=progress)
+    write_mcap(folder / MCAP_FILE, steps, meta["fps"], description_for(meta), progress=progress,
+               obs_names=meta.get("obs_names"))
     write_table(folder / TABLE_FILE, steps)
     (folder / META_FILE).write_text(json.dumps(meta, indent=2) + "\n")
 

@@ -54,12 +54,23 @@ def _episode_messages(steps: Steps, bounds: np.ndarray) -> list[bytes]:
     return out
 
 
+KEYPOINTS_TOPIC = "/scene/keypoints"
+
+
 def write_mcap(path: str | Path, steps: Steps, fps: float, description: dict[str, str],
-               progress: Callable[[int], None] | None = None, chunk_size: int = 1 << 20) -> None:
+               progress: Callable[[int], None] | None = None, chunk_size: int = 1 << 20,
+               obs_names: list[str] | None = None) -> None:
     """Write `steps` to `path`. `description` goes into the `bridger` metadata record.
+    Where `obs_names` name world positions (P_x, P_y, P_z), a `/scene/keypoints` channel
+    (foxglove.PointCloud, frame "world", one message a step) carries them for Foxglove's 3D
+    panel; its channel metadata lists the points in order.
 
     `progress(n)` is called with the number of rows written since the last call.
     """
+    from pipeline.data.foxglove import PointCloud, descriptor_set, keypoint_groups, point_cloud  # noqa: PLC0415
+
+    groups = keypoint_groups(obs_names)
+    cols = [i for _, triple in groups for i in triple]
     times = _log_times(len(steps), fps).tolist()
     bounds = steps.episode_bounds()
     ep_msgs = _episode_messages(steps, bounds)
@@ -71,6 +82,12 @@ def write_mcap(path: str | Path, steps: Steps, fps: float, description: dict[str
         writer = Writer(f, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         writer.start(profile=PROFILE, library="bridger")
         ids = _register(writer, steps)
+        if groups:
+            sid = writer.register_schema(name="foxglove.PointCloud", encoding="protobuf",
+                                         data=descriptor_set(PointCloud))
+            ids[KEYPOINTS_TOPIC] = writer.register_channel(
+                topic=KEYPOINTS_TOPIC, message_encoding="protobuf", schema_id=sid,
+                metadata={"frame": "world", "points": ",".join(name for name, _ in groups)})
         writer.add_metadata(METADATA_NAME, {k: str(v) for k, v in description.items()})
         starts = set(bounds[:, 0].tolist())
         for r in range(len(steps)):
@@ -84,6 +101,9 @@ def write_mcap(path: str | Path, steps: Steps, fps: float, description: dict[str
             writer.add_message(ids["/step"], t, proto.StepResult(
                 episode_index=e, frame_index=i, reward=reward[r], terminated=term[r],
                 truncated=trunc[r], success=succ[r]).SerializeToString(), t, sequence=r)
+            if groups:
+                xyz = steps.observation[r, cols].reshape(len(groups), 3)
+                writer.add_message(ids[KEYPOINTS_TOPIC], t, point_cloud(t, xyz, "world"), t, sequence=r)
             if progress and (r + 1) % 1000 == 0:
                 progress(1000)
         writer.finish()

@@ -415,66 +415,6 @@ def make_acronym_dataset(out: str | Path, grasp_files: list, mesh_root: str | Pa
 
 # -- Foxglove channels in the MCAP -------------------------------------------------------
 
-def _foxglove():
-    """Message classes for foxglove.PointCloud, PosesInFrame and FrameTransforms (field
-    numbers as in the Foxglove SDK's .proto files), built from a descriptor here, and the
-    serialised FileDescriptorSet (with google/protobuf/timestamp.proto)."""
-    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory, timestamp_pb2
-
-    F = descriptor_pb2.FieldDescriptorProto
-    ts = descriptor_pb2.FileDescriptorProto()
-    timestamp_pb2.DESCRIPTOR.CopyToProto(ts)
-    fp = descriptor_pb2.FileDescriptorProto(name="foxglove/bridger_grasp.proto", package="foxglove",
-                                            syntax="proto3",
-                                            dependency=["google/protobuf/timestamp.proto"])
-    scalar = {"double": F.TYPE_DOUBLE, "string": F.TYPE_STRING, "fixed32": F.TYPE_FIXED32,
-              "bytes": F.TYPE_BYTES}
-
-    def msg(name, fields):
-        m = fp.message_type.add(name=name)
-        for fname, num, ftype, rep in fields:
-            kw = {"name": fname, "number": num,
-                  "label": F.LABEL_REPEATED if rep else F.LABEL_OPTIONAL}
-            if ftype in scalar:
-                kw["type"] = scalar[ftype]
-            elif ftype == "NumericType":
-                kw.update(type=F.TYPE_ENUM, type_name=".foxglove.PackedElementField.NumericType")
-            else:
-                kw.update(type=F.TYPE_MESSAGE, type_name=ftype)
-            m.field.add(**kw)
-        return m
-
-    msg("Vector3", [("x", 1, "double", False), ("y", 2, "double", False), ("z", 3, "double", False)])
-    msg("Quaternion", [("x", 1, "double", False), ("y", 2, "double", False),
-                       ("z", 3, "double", False), ("w", 4, "double", False)])
-    msg("Pose", [("position", 1, ".foxglove.Vector3", False),
-                 ("orientation", 2, ".foxglove.Quaternion", False)])
-    pef = msg("PackedElementField", [("name", 1, "string", False), ("offset", 2, "fixed32", False),
-                                     ("type", 3, "NumericType", False)])
-    enum = pef.enum_type.add(name="NumericType")
-    for i, n in enumerate(["UNKNOWN", "UINT8", "INT8", "UINT16", "INT16", "UINT32", "INT32",
-                           "FLOAT32", "FLOAT64"]):
-        enum.value.add(name=n, number=i)
-    TS = ".google.protobuf.Timestamp"
-    msg("PointCloud", [("timestamp", 1, TS, False), ("frame_id", 2, "string", False),
-                       ("pose", 3, ".foxglove.Pose", False), ("point_stride", 4, "fixed32", False),
-                       ("fields", 5, ".foxglove.PackedElementField", True), ("data", 6, "bytes", False)])
-    msg("PosesInFrame", [("timestamp", 1, TS, False), ("frame_id", 2, "string", False),
-                         ("poses", 3, ".foxglove.Pose", True)])
-    msg("FrameTransform", [("timestamp", 1, TS, False), ("parent_frame_id", 2, "string", False),
-                           ("child_frame_id", 3, "string", False),
-                           ("translation", 4, ".foxglove.Vector3", False),
-                           ("rotation", 5, ".foxglove.Quaternion", False)])
-    msg("FrameTransforms", [("transforms", 1, ".foxglove.FrameTransform", True)])
-    pool = descriptor_pool.DescriptorPool()
-    pool.Add(ts)
-    pool.Add(fp)
-    classes = {n: message_factory.GetMessageClass(pool.FindMessageTypeByName(f"foxglove.{n}"))
-               for n in ("PointCloud", "PosesInFrame", "FrameTransforms")}
-    fds = descriptor_pb2.FileDescriptorSet(file=[ts, fp]).SerializeToString()
-    return classes, fds
-
-
 FOXGLOVE_TOPICS = {"/grasp/cloud": "PointCloud", "/grasp/poses": "PosesInFrame",
                    "/grasp/gripper": "FrameTransforms"}
 
@@ -492,7 +432,9 @@ def add_foxglove_channels(path: str | Path, steps: Steps) -> None:
     from mcap.writer import CompressionType, Writer
 
     path = Path(path)
-    classes, fds = _foxglove()
+    from pipeline.data.foxglove import FrameTransforms, PointCloud, PosesInFrame, descriptor_set  # noqa: PLC0415
+
+    classes = {"PointCloud": PointCloud, "PosesInFrame": PosesInFrame, "FrameTransforms": FrameTransforms}
     ns = int(round(1e9 / FPS))
     times = np.arange(len(steps), dtype=np.int64) * ns + 1
     bounds = steps.episode_bounds()
@@ -549,7 +491,7 @@ def add_foxglove_channels(path: str | Path, steps: Steps) -> None:
                                                        schema_ids.get(c.schema_id, 0), dict(c.metadata))
         fox = {}
         for topic, mname in FOXGLOVE_TOPICS.items():
-            sid = writer.register_schema(f"foxglove.{mname}", "protobuf", fds)
+            sid = writer.register_schema(f"foxglove.{mname}", "protobuf", descriptor_set(classes[mname]))
             fox[topic] = writer.register_channel(topic, "protobuf", sid, {"frame": "centred"})
         src.seek(0)
         for rec in make_reader(src).iter_metadata():
