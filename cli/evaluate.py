@@ -32,6 +32,8 @@ def evaluate(
     episodes: int = typer.Option(10, help="episodes per seed"),
     seeds: str = typer.Option("0,1,2", help="evaluation seeds; episode e of seed s resets with s*10000+e"),
     envs: int = typer.Option(10, "--envs", help="environments stepped together (one network forward serves all)"),
+    env_workers: int = typer.Option(1, "--env-workers", help="processes stepping environments, each its block of "
+                                                             "the episodes (results as with 1)"),
     rerun: bool = typer.Option(False, "--rerun", help="write rollouts.rrd (diffusion intermediates, actions, scene)"),
     rerun_episodes: int = typer.Option(2, help="with --rerun: episodes of the first seed logged at every K"),
     camera_every: int = typer.Option(0, help="with --rerun: an offscreen camera frame every N env steps (slow)"),
@@ -54,7 +56,7 @@ def evaluate(
 
     cfg = stage.EvalConfig(target=target, task=task, steps=_ints(steps, "--steps"), sampler=sampler,
                            episodes=episodes,
-                           seeds=_ints(seeds, "--seeds"), envs=envs, rerun=rerun, rerun_episodes=rerun_episodes,
+                           seeds=_ints(seeds, "--seeds"), envs=envs, env_workers=env_workers, rerun=rerun, rerun_episodes=rerun_episodes,
                            camera_every=camera_every, dataset=dataset, out=out, device=device,
                            obs_horizon=obs_horizon, pred_horizon=pred_horizon, action_horizon=action_horizon,
                            torch_threads=threads, grasps=grasps,

@@ -31,9 +31,10 @@ def _row(target, k: int, seed: int, episode: int, r: EpisodeResult) -> tuple:
 
 def run_episodes(target, steps, seeds, episodes: int, envs: int, device, rrd: Path | None = None,
                  rerun_episodes: int = 0, camera_every: int = 0,
-                 on_episode: Callable[[EpisodeResult], None] | None = None) -> pl.DataFrame:
-    """Every (K, seed, episode) of the target, one row each (COLUMNS). Episode e of seed s
-    resets with s * 10000 + e, so every method meets the same initial states."""
+                 on_episode: Callable[[EpisodeResult], None] | None = None, first: int = 0) -> pl.DataFrame:
+    """Every (K, seed, episode) of the target, one row each (COLUMNS), for episodes first ..
+    first + episodes - 1. Episode e of seed s resets with s * 10000 + e, so every method meets
+    the same initial states (and a block of episodes is the same wherever it runs)."""
     task = target.task
     rows = []
     rec = None
@@ -43,11 +44,11 @@ def run_episodes(target, steps, seeds, episodes: int, envs: int, device, rrd: Pa
         rec = new_rrd("bridger_eval", rrd)
         rec.send_blueprint(rollout_blueprint({f"K{k} ep{e}": f"/eval/K{k}/seed{seeds[0]}/ep{e}" for k in steps
                                               for e in range(rerun_episodes)}, camera=camera_every > 0))
-    env_list = [task.make(episode_key(seeds[0], i)) for i in range(min(envs, episodes))]
+    env_list = [task.make(episode_key(seeds[0], first + i)) for i in range(min(envs, episodes))]
     try:
         for k in steps:
             for seed in seeds:
-                keys = [episode_key(seed, e) for e in range(episodes)]
+                keys = [episode_key(seed, e) for e in range(first, first + episodes)]
                 chunk_fn = (policy_chunk_fn(target.policy, target.source, k, device) if target.kind == "run"
                             else source_chunk_fn(target.source, device))
                 hook = None
@@ -57,7 +58,7 @@ def run_episodes(target, steps, seeds, episodes: int, envs: int, device, rrd: Pa
                                                   for e in range(rerun_episodes)}, task.action_dim, camera_every)
                 results = rollout(task, env_list, chunk_fn, target.normalizer, target.window, keys, hook=hook,
                                   on_episode=on_episode)
-                rows += [_row(target, k, seed, e, r) for e, r in enumerate(results)]
+                rows += [_row(target, k, seed, first + i, r) for i, r in enumerate(results)]
     finally:
         for env in env_list:
             env.close()

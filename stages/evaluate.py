@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+import polars as pl
 import torch
 
 from pipeline.bridge.policy import Policy
@@ -35,9 +36,10 @@ from pipeline.sources.ref import ref_slug, source_kind
 from pipeline.checkpoint import CheckpointError, load_run
 from pipeline.data.normalize import MinMax, Normalizer
 from pipeline.envs.registry import TASKS, get_task
-from pipeline.evaluation import run_episodes, summarize
+from pipeline.evaluation import SCHEMA, run_episodes, summarize
+from pipeline.parallel import Job, run_jobs
 from pipeline.data.windows import WindowSpec
-from pipeline.rollout import EpisodeResult, NonFiniteAction, window_from_dict
+from pipeline.rollout import EpisodeResult, NonFiniteAction, episode_key, window_from_dict
 from stages.common import StageError, atomic_dir
 from pipeline.store import device as resolve_device
 from pipeline.store import threads as torch_threads
@@ -56,6 +58,7 @@ class EvalConfig:
     episodes: int = 10
     seeds: tuple[int, ...] = (0, 1, 2)
     envs: int = 10                                # environments stepped together
+    env_workers: int = 1                          # processes, each stepping its block of the episodes
     rerun: bool = False
     rerun_episodes: int = 2
     camera_every: int = 0                         # with rerun: a camera frame every N env steps
@@ -249,9 +252,9 @@ def out_folder(cfg: EvalConfig) -> Path:
 
 
 def check_config(cfg: EvalConfig) -> None:
-    for name in ("episodes", "envs"):
+    for name in ("episodes", "envs", "env_workers"):
         if getattr(cfg, name) < 1:
-            raise StageError(f"--{name}: must be at least 1 (got {getattr(cfg, name)})")
+            raise StageError(f"--{name.replace('_', '-')}: must be at least 1 (got {getattr(cfg, name)})")
     if not cfg.seeds:
         raise StageError("--seeds: give at least one seed, e.g. --seeds 0,1,2")
     if min(cfg.seeds) < 0:
@@ -267,6 +270,33 @@ def check_config(cfg: EvalConfig) -> None:
 
 
 # --- running -------------------------------------------------------------------------------
+
+def _block(cfg: EvalConfig, first: int, count: int, rrd: Path | None, n_rrd: int, progress) -> list[dict]:
+    """Episodes first .. first + count - 1 of every K and seed, in a worker process (the target
+    is resolved there from its config)."""
+    def run_block(device):
+        target = resolve(cfg, device)
+        return run_episodes(target, target.steps, cfg.seeds, count, cfg.envs, device, rrd, n_rrd, cfg.camera_every,
+                            first=first).to_dicts()
+    return _with_threads(cfg, run_block)
+
+
+def _in_workers(cfg: EvalConfig, target, rrd: Path | None, n_rrd: int, on_episode) -> pl.DataFrame:
+    """`--env-workers W`: the episodes cut into W contiguous blocks, each stepped in its own
+    process (the first also records the Rerun episodes); rows in the one-process order."""
+    workers = min(cfg.env_workers, cfg.episodes)
+    edges = [round(i * cfg.episodes / workers) for i in range(workers + 1)]
+    jobs = [Job(f"episodes {a}..{b - 1}", _block, (cfg, a, b - a, rrd if a == 0 else None, n_rrd if a == 0 else 0))
+            for a, b in zip(edges[:-1], edges[1:])]
+    results = run_jobs(jobs, workers)
+    df = pl.DataFrame([row for job in jobs for row in results[job.label]], schema=SCHEMA, orient="row")
+    df = df.sort("steps", "seed", "episode", maintain_order=True)
+    for row in df.iter_rows(named=True):     # progress once the blocks are back
+        on_episode(EpisodeResult(key=episode_key(row["seed"], row["episode"]), success=row["success"],
+                                 subtasks=row["subtasks"], ret=row["return"], length=row["length"],
+                                 roughness=row["roughness"]))
+    return df
+
 
 def run(cfg: EvalConfig, progress: Callable[[EpisodeResult, int, int, int], None] | None = None) -> Path:
     """Evaluate; `progress(result, done, total, successes)` after every episode. A grasp run
@@ -296,7 +326,8 @@ def _run(cfg: EvalConfig, device: torch.device, progress, t_start: float) -> Pat
         raise StageError(f"--sampler {cfg.sampler}: a bare source ({cfg.target}) has no sampler; "
                          f"--sampler chooses a BRIDGeR run's")
     final = out_folder(cfg)
-    ignored = ("overwrite", "grasps", "splits")   # grasps/splits: task grasp only (stages/grasp.py)
+    # grasps/splits: task grasp only (stages/grasp.py); env_workers changes where, not what
+    ignored = ("overwrite", "grasps", "splits", "env_workers")
     resolved = {**{k: v for k, v in asdict(cfg).items() if k not in ignored}, "steps": list(target.steps),
                 "device": str(device), "window": asdict(target.window), "method": target.method,
                 "source": target.source_ref}
@@ -314,9 +345,12 @@ def _run(cfg: EvalConfig, device: torch.device, progress, t_start: float) -> Pat
 
     with output_lock(final), atomic_dir(final, overwrite=cfg.overwrite) as tmp:
         try:
-            df = run_episodes(target, target.steps, cfg.seeds, cfg.episodes,
-                              cfg.envs, device, tmp / "rollouts.rrd" if cfg.rerun else None,
-                              min(cfg.rerun_episodes, cfg.episodes), cfg.camera_every, on_episode)
+            rrd, n_rrd = tmp / "rollouts.rrd" if cfg.rerun else None, min(cfg.rerun_episodes, cfg.episodes)
+            if cfg.env_workers > 1:
+                df = _in_workers(cfg, target, rrd, n_rrd, on_episode)
+            else:
+                df = run_episodes(target, target.steps, cfg.seeds, cfg.episodes, cfg.envs, device, rrd, n_rrd,
+                                  cfg.camera_every, on_episode)
         except NonFiniteAction as exc:
             raise StageError(f"{target.run_dir or target.source_ref}: {exc}; no evaluation was written") from None
         df.write_parquet(tmp / "episodes.parquet")

@@ -244,6 +244,25 @@ def test_camera_frames_are_jpeg_on_the_env_step_timeline(workdirs):
 
 
 @pytest.mark.slow
+def test_env_workers_give_the_episodes_of_one_process(workdirs):
+    """--env-workers 2: the episodes cut into two blocks stepped in two processes give the
+    same episodes (success, sub-tasks, length; returns to float32 batch noise) in the same
+    order, and the Rerun recording of the first episodes still comes from the first block."""
+    tiny_run(workdirs[1] / "tiny", sampler="jump")
+    frames = []
+    for workers in (1, 2):
+        res = invoke("evaluate", "tiny", "--steps", "1,2", "--episodes", 5, "--seeds", "0,3", "--envs", 2,
+                     "--env-workers", workers, "--rerun", "--rerun-episodes", 1, "--out", f"ew{workers}")
+        assert res.exit_code == 0, res.output
+        frames.append(pl.read_parquet(workdirs[1] / f"ew{workers}" / "episodes.parquet"))
+        assert (workdirs[1] / f"ew{workers}" / "rollouts.rrd").stat().st_size > 0
+    one, two = frames
+    cols = ["steps", "seed", "episode", "success", "subtasks", "length"]
+    assert one.select(cols).equals(two.select(cols)) and one.height == 2 * 2 * 5
+    np.testing.assert_allclose(one["return"], two["return"], rtol=0.03)
+
+
+@pytest.mark.slow
 def test_batched_evaluation_equals_unbatched(workdirs):
     # the SDE: each episode's noise comes from its own generator, as its source sample does
     tiny_run(workdirs[1] / "tiny", sampler="sde")
