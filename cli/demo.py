@@ -70,6 +70,8 @@ def demo(
                                                     "residual-cvae, ddim [default: the setting's all]"),
     executor: str = typer.Option("local", help="where trainings and evaluations run: local (worker processes) | "
                                                "ray (Ray tasks; RAY_ADDRESS selects a cluster)"),
+    train_seeds: str = typer.Option("0", help="train every model once per seed, comma list (the paper: 0,1,2); "
+                                              "the tables' ± is then over training and evaluation seeds"),
     overwrite: bool = typer.Option(False, help="redo every stage even where its manifest is current"),
 ) -> None:
     """Collect demonstrations, fit the CVAE, train BRIDGeR (CVAE, heuristic, Gaussian) and
@@ -81,6 +83,7 @@ def demo(
                            tasks=tuple(t.strip() for t in tasks.split(",") if t.strip()), sampler=sampler,
                            velocity=velocity, prediction=prediction, gamma_scale=gamma_scale, eps_scale=eps_scale,
                            device=device, threads=threads, workers=workers, data_size=data_size, executor=executor,
+                           train_seeds=_ints("--train-seeds", train_seeds),
                            steps=None if steps is None else _ints("--steps", steps),
                            models=None if models is None else tuple(m.strip() for m in models.split(",") if m.strip()),
                            overwrite=overwrite)

@@ -81,6 +81,9 @@ class DemoConfig:
     executor: str = "local"
     steps: tuple[int, ...] | None = None    # K evaluated [default: the budget's]
     models: tuple[str, ...] | None = None   # which of the setting's columns (Model.key) [default: all]
+    # each model trained once per seed (the paper: 3); the tables' ± is then over (training
+    # run, evaluation seed) pairs. Seed 0 keeps the plain run name, seed t adds "-tT".
+    train_seeds: tuple[int, ...] = (0,)
     overwrite: bool = False
 
 
@@ -206,6 +209,8 @@ def run(cfg: DemoConfig, log: Log | None = None, start: Start | None = None) -> 
         raise StageError(f"--workers {workers}: must be at least 1")
     tasks = tasks_of(cfg)
     windows = windows_of(cfg)
+    if not cfg.train_seeds or len(set(cfg.train_seeds)) != len(cfg.train_seeds) or min(cfg.train_seeds) < 0:
+        raise StageError(f"--train-seeds {','.join(map(str, cfg.train_seeds))}: expected distinct seeds >= 0")
     if cfg.executor not in EXECUTORS:
         raise StageError(f"--executor {cfg.executor!r}: expected one of {', '.join(EXECUTORS)}")
     gpus = 1.0 if cfg.executor == "ray" and resolve_device(cfg.device).type == "cuda" else 0.0
@@ -232,22 +237,24 @@ def run(cfg: DemoConfig, log: Log | None = None, start: Start | None = None) -> 
         runs = {}
         todo = []
         for m in models_of(cfg, task):
-            tcfg = train_config(m, dataset.name, cvae_name, m.name(tprefix), b, cfg)
-            label = f"train {m.name(tprefix)}"
-            runs[m] = runs_dir() / tcfg.out
-            if not cfg.overwrite and train_stage.is_current(tcfg):
-                log(f"train: {runs[m]} is current, skipped")
-                skipped[label], walls[label] = True, 0.0
-            else:
-                todo.append(Job(label, jobs.train_job, (tcfg,), gpus=gpus))
+            for ts in cfg.train_seeds:             # training seed 0 keeps the run's plain name
+                name = m.name(tprefix) + (f"-t{ts}" if ts else "")
+                tcfg = train_config(m, dataset.name, cvae_name, name, b, cfg, seed=ts)
+                label = f"train {name}"
+                runs[(m, ts)] = runs_dir() / tcfg.out
+                if not cfg.overwrite and train_stage.is_current(tcfg):
+                    log(f"train: {runs[(m, ts)]} is current, skipped")
+                    skipped[label], walls[label] = True, 0.0
+                else:
+                    todo.append(Job(label, jobs.train_job, (tcfg,), gpus=gpus))
         where = "on Ray" if cfg.executor == "ray" else f"{workers} at a time"
         for label, res in run_jobs(todo, workers, jobs.combined(start, f"training ({where})",
                                                             {j.label: j.args[0].steps for j in todo}),
                                    threads=cfg.threads or 1, executor=cfg.executor).items():
             skipped[label], walls[label] = False, res["wall_s"]
             log(f"train: {res['folder']} ({res['steps']} steps, final loss {res['loss']:.4f}, {res['wall_s']:.0f} s)")
-        for m, folder in runs.items():
-            params[m.name(tprefix)] = json.loads((folder / "manifest.json").read_text())["figures"]["params"]
+        for folder in runs.values():
+            params[folder.name] = json.loads((folder / "manifest.json").read_text())["figures"]["params"]
         runs_all[task] = runs
         ecfgs = {f"evaluate {folder.name}": evaluate_stage.EvalConfig(target=str(folder), steps=b.steps, **common)
                  for folder in runs.values()}
@@ -262,7 +269,7 @@ def run(cfg: DemoConfig, log: Log | None = None, start: Start | None = None) -> 
         evals += jobs.evaluate_all(ecfgs, workers, skipped, walls, log, start, cfg.executor)
     rerun_k = max([k for k in b.steps if k <= 5] or [min(b.steps)])
     first = runs_all[tasks[0]]
-    rerun_run = first[next((m for m in first if m.method == "bridger"), next(iter(first)))]
+    rerun_run = first[next((key for key in first if key[0].method == "bridger"), next(iter(first)))]
     rcfg = evaluate_stage.EvalConfig(target=str(rerun_run), steps=(rerun_k,), episodes=b.rerun_episodes,
                                      seeds=(b.seeds[0],), envs=b.rerun_episodes, rerun=True,
                                      rerun_episodes=b.rerun_episodes, out=f"{prefix}-rerun", device=cfg.device,

@@ -286,3 +286,21 @@ def test_tiny_kitchen_demo_reports_subtasks_beside_the_paper(workdirs):
         assert cells[("DDIM", k)][0] == pytest.approx(float(per_seed.mean()), abs=0.005)
     meta = json.loads((runs.parent / "datasets" / "demo-kitchen-tiny" / "meta.json").read_text())
     assert meta["num_episodes"] == 2 and meta["provenance"]["policy"] == "scripted" and meta["task"] == "kitchen"
+
+
+@pytest.mark.slow
+def test_train_seeds_train_each_model_per_seed_and_pool_them(workdirs):
+    """--train-seeds 0,1: every model twice (seed 0 under its plain name, seed 1 as -t1, different
+    weights); a cell pools both runs: its mean is the mean of the (run, evaluation seed) rates."""
+    _, runs = workdirs
+    out = runs / "ts"
+    res = CliRunner().invoke(load_commands(), ["demo", "--budget", "tiny", "--train-seeds", "0,1", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    a, b = (runs / "demo-door-scripted-tiny-ddim", runs / "demo-door-scripted-tiny-ddim-t1")
+    assert (a / "model.safetensors").read_bytes() != (b / "model.safetensors").read_bytes()
+    stats = json.loads((out / "stats.json").read_text())
+    rates = [pl.read_parquet(r / "eval" / "episodes.parquet").filter(pl.col("steps") == 1)
+             .group_by("seed").agg(pl.col("success").cast(pl.Float64).mean())["success"].to_list() for r in (a, b)]
+    cell = next(c for c in stats["cells"] if c["method"] == "ddim" and c["K"] == 1)
+    assert cell["seeds"] == 2 and cell["seed_mean"] == pytest.approx(float(np.mean(sum(rates, []))))
+    assert "Training seeds: every model trained with seeds 0, 1" in (out / "report.md").read_text()

@@ -22,7 +22,7 @@ def cell_stats(df: pl.DataFrame) -> list[dict]:
     out = []
     keys = ["task", "method", "source_kind", "interpolant", "steps"]
     for key, g in sorted(df.group_by(keys), key=lambda x: (*map(str, x[0][:4]), x[0][4])):
-        per_seed = g.group_by("seed").agg(pl.col("success").cast(pl.Float64).mean().alias("s"))["s"].to_numpy()
+        per_seed = g.group_by(["eval", "seed"]).agg(pl.col("success").cast(pl.Float64).mean().alias("s"))["s"].to_numpy()
         n, succ = g.height, int(g["success"].sum())
         p = succ / n
         out.append({
@@ -159,6 +159,9 @@ def facts(cfg, b, metas: dict[str, tuple[dict, Path, dict]], params: dict,
                               f"{prov.get('policy')} with its own action noise (expert success in them "
                               f"{rate if rate is None else f'{rate:.2f}'}), {data_meta.get('num_steps')} steps, "
                               f"dataset {dataset}.")
+    if len(getattr(cfg, "train_seeds", (0,))) > 1:
+        data_lines.append(f"Training seeds: every model trained with seeds {', '.join(map(str, cfg.train_seeds))}; a "
+                          f"cell's mean ± std is over (training seed, evaluation seed) pairs.")
     if cfg.data_size is not None:
         data_lines.append(f"Data size {cfg.data_size}: the CVAE and every model trained on {data_windows(cfg.data_size, cfg.setting)} "
                           f"windows of the data, spread evenly over it (seeded).")

@@ -102,13 +102,15 @@ def load(folders) -> tuple[pl.DataFrame, list[dict]]:
 
 
 def cells(df: pl.DataFrame) -> pl.DataFrame:
-    """(task, method, source_kind, interpolant, steps) -> mean, std over seeds, seeds, metric."""
-    per_seed = df.group_by(["task", "method", "source_kind", "interpolant", "steps", "seed", "metric"]).agg(
+    """(task, method, source_kind, interpolant, steps) -> mean, std over seeds, seeds, metric.
+    A "seed" is an (evaluation folder, evaluation seed) pair: a column trained with several
+    training seeds (one evaluation each) spreads over training and evaluation seeds."""
+    per_seed = df.group_by(["task", "method", "source_kind", "interpolant", "steps", "eval", "seed", "metric"]).agg(
         pl.when(pl.col("metric").first() == "subtasks").then(pl.col("subtasks").cast(pl.Float64).mean())
         .otherwise(pl.col("success").cast(pl.Float64).mean()).alias("score"))
     return per_seed.group_by(["task", "method", "source_kind", "interpolant", "steps", "metric"]).agg(
         pl.col("score").mean().alias("mean"), pl.col("score").std(ddof=0).alias("std"),
-        pl.col("seed").n_unique().alias("seeds"))
+        pl.len().alias("seeds"))
 
 
 Column = tuple[str, str, str]  # (method, source kind, interpolant)
