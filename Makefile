@@ -83,4 +83,4 @@ paper-adroit-expert: $(STAMP)
 # residual -> success and EMD at each K -> report. GRASP_BUDGET=default | tiny.
 GRASP_BUDGET ?= default
 paper-grasp: $(STAMP)
-	$(BRIDGER) grasp-study --budget $(GRASP_BUDGET) --out runs/paper-grasp-$(GRASP_BUDGET)
+	$(BRIDGER) grasp-study --budget $(GRASP_BUDGET) --out runs/paper-grasp-$(GRASP_BUDGET) --executor $(EXECUTOR)

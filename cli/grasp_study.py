@@ -22,6 +22,8 @@ def grasp_study(
     device: str = typer.Option("auto", help="auto | cpu | cuda | cuda:N"),
     threads: int = typer.Option(1, help="torch CPU threads for fitting and training"),
     seed: int = typer.Option(0, help="seed of the dataset, the CVAE and every model"),
+    workers: Optional[int] = typer.Option(None, help="trainings side by side [default: one per core]"),
+    executor: str = typer.Option("local", help="local (worker processes) | ray (Ray tasks; RAY_ADDRESS: a cluster)"),
     overwrite: bool = typer.Option(False, help="redo every stage even where its manifest is current"),
 ) -> None:
     """Procedural grasp dataset -> CVAE -> BRIDGeR (CVAE, heuristic, Gaussian; Power3 and Linear),
@@ -29,7 +31,8 @@ def grasp_study(
     from stages import grasp_study as stage  # noqa: PLC0415
 
     cfg = stage.GraspStudyConfig(budget=budget, out=out, gamma_scale=gamma_scale, eps_scale=eps_scale,
-                                 sampler=sampler, device=device, threads=threads, seed=seed, overwrite=overwrite)
+                                 sampler=sampler, device=device, threads=threads, seed=seed, workers=workers,
+                                 executor=executor, overwrite=overwrite)
     result = stage.run(cfg, log=lambda line: console.print(line))
     done = [k for k, v in result.skipped.items() if v]
     if done and len(done) == len(result.skipped):

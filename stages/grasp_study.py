@@ -33,6 +33,7 @@ from pipeline.bridge import defaults
 from stages.common import StageError
 from pipeline.store import find_dataset, runs_dir
 from pipeline.manifest import write_json
+from pipeline.parallel import EXECUTORS, Job, default_workers, run_jobs
 
 Log = Callable[[str], None]
 
@@ -95,6 +96,8 @@ class GraspStudyConfig:
     device: str = "auto"
     threads: int = 1
     seed: int = 0
+    workers: int | None = None        # trainings side by side [default: one per core]
+    executor: str = "local"           # local | ray (pipeline/parallel.py)
     overwrite: bool = False
 
 
@@ -177,11 +180,18 @@ def _train_cfg(m: GraspModel, b: GraspBudget, cfg: GraspStudyConfig):
         device=cfg.device, threads=cfg.threads, out=m.name))
 
 
+def _gpus(cfg: GraspStudyConfig) -> float:
+    from pipeline.store import device  # noqa: PLC0415
+    return 1.0 if cfg.executor == "ray" and device(cfg.device).type == "cuda" else 0.0
+
+
 def run(cfg: GraspStudyConfig, log: Log | None = None) -> GraspStudyResult:
     log = log or (lambda line: None)
     t0 = time.perf_counter()
     if cfg.budget not in BUDGETS:
         raise StageError(f"--budget {cfg.budget!r}: expected one of {', '.join(BUDGETS)}")
+    if cfg.executor not in EXECUTORS:
+        raise StageError(f"--executor {cfg.executor!r}: expected one of {', '.join(EXECUTORS)}")
     b = BUDGETS[cfg.budget]
     out = Path(cfg.out) if cfg.out else runs_dir() / ("grasp-study" + ("" if cfg.budget == "default" else f"-{cfg.budget}"))
     out = out.resolve()
@@ -201,15 +211,17 @@ def run(cfg: GraspStudyConfig, log: Log | None = None) -> GraspStudyResult:
             skipped["fit-source"] = res.skipped
             log(f"fit-source: {'current' if res.skipped else 'fitted'} {res.folder.name} "
                 f"({res.figures.get('params', '?')} parameters)")
+            from stages import jobs  # noqa: PLC0415
             from stages import train as train_stage  # noqa: PLC0415
-            for m in MODELS:
+            todo = []
+            for m in MODELS:                   # independent: `workers` at a time, or as Ray tasks
                 tcfg = _train_cfg(m, b, cfg)
-                current = not cfg.overwrite and train_stage.is_current(tcfg)
-                if not current:
-                    t = time.perf_counter()
-                    train_stage.train_and_save(dataclasses.replace(tcfg, overwrite=True))
-                    log(f"train: {m.name} in {time.perf_counter() - t:.0f} s")
-                skipped[f"train {m.name}"] = current
+                skipped[f"train {m.name}"] = not cfg.overwrite and train_stage.is_current(tcfg)
+                if not skipped[f"train {m.name}"]:
+                    todo.append(Job(f"train {m.name}", jobs.train_job, (tcfg,), gpus=_gpus(cfg)))
+            workers = cfg.workers if cfg.workers is not None else default_workers(cfg.threads)
+            for label, res in run_jobs(todo, workers, threads=cfg.threads, executor=cfg.executor).items():
+                log(f"{label} in {res['wall_s']:.0f} s")
             from stages import evaluate as ev  # noqa: PLC0415
             from stages.grasp import evaluate as grasp_evaluate  # noqa: PLC0415
             folders = []
