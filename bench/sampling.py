@@ -3,8 +3,8 @@ equal width, measured side by side in one run.
 
 At Adroit door size (chunk 64 × 28, observation 2 × 39) with a temporal U-Net of about the
 published BRIDGeR code's size per field (~33M parameters), at batch 1 and 16 and K = 1, 5, 20:
-- ours: one network whose heads give every field (two heads, v and ŝ; or v alone, trained
-  without the score for the ODE), one forward per step, sampled from the EMA copy directly;
+- ours: one network whose heads give every field (two heads, v and ŝ, for the ODE; or the
+  default one head â1 for the jump sampler), one forward per step, from the EMA copy directly;
 - the published layout (bench/published.py): three networks, two evaluated per step, the
   EMA store/copy/restore on every sample call;
 - DDIM at the same width (one head);
@@ -30,10 +30,10 @@ KS = (1, 5, 20)
 @torch.no_grad()
 def run(out: Path, reps: int = 3) -> dict:
     torch.manual_seed(0)
-    ours = {"two_head_ode": Policy(PolicyConfig(method="bridger", sampler="ode"),
-                                   build_net("unet", heads=("v", "s"), **DOOR).eval()),
-            "one_head_jump": Policy(PolicyConfig(method="bridger", sampler="jump", score=False),
-                                    build_net("unet", heads=("v",), **DOOR).eval())}
+    two = PolicyConfig(method="bridger", sampler="ode", velocity="decomposed", score=True)   # heads v, ŝ
+    one = PolicyConfig(method="bridger")                     # the default: one head (â1), jump sampler
+    ours = {"two_head_ode": Policy(two, build_net("unet", heads=two.heads, **DOOR).eval()),
+            "one_head_jump": Policy(one, build_net("unet", heads=one.heads, **DOOR).eval())}
     ddim_pol = Policy(PolicyConfig(method="ddim"), build_net("unet", heads=("x0",), **DOOR).eval())
     published = PublishedLayout(**DOOR).eval()
     interp = Interpolant()

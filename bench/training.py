@@ -54,9 +54,11 @@ def _published_step_fn(model: PublishedLayout, batch: int):
 
 def run(out: Path, batch: int = 32, reps: int = 3) -> dict:
     torch.manual_seed(0)
+    two = PolicyConfig(method="bridger", velocity="decomposed", score=True)   # heads v, ŝ
+    one = PolicyConfig(method="bridger")                                     # the default: one head, â1
     variants = {
-        "bridger_two_head": Policy(PolicyConfig(method="bridger"), build_net("unet", heads=("v", "s"), **DOOR)),
-        "bridger_one_head": Policy(PolicyConfig(method="bridger", score=False), build_net("unet", heads=("v",), **DOOR)),
+        "bridger_two_head": Policy(two, build_net("unet", heads=two.heads, **DOOR)),
+        "bridger_one_head": Policy(one, build_net("unet", heads=one.heads, **DOOR)),
         "ddim": Policy(PolicyConfig(method="ddim"), build_net("unet", heads=("x0",), **DOOR)),
         "residual": Policy(PolicyConfig(method="residual"), build_net("unet", heads=("residual",), **DOOR)),
     }

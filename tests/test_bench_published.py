@@ -3,6 +3,7 @@ it must do the work it claims (three networks, two per sampling step, the EMA sw
 out on every sample call, three losses per training step)."""
 from __future__ import annotations
 
+import pytest
 import torch
 
 from bench.published import PublishedLayout
@@ -47,3 +48,18 @@ def test_published_layout_trains_all_three_networks():
     model.update_ema()                                      # fixed decay 0.75, as published
     for old, new, p in zip(before, model.shadow, model.parameters()):
         torch.testing.assert_close(new, 0.75 * old + 0.25 * p.detach())
+
+
+@pytest.mark.parametrize("module", ["bench.sampling", "bench.training", "bench.score"])
+def test_benchmarks_run_with_the_current_defaults(module, tmp_path, monkeypatch):
+    """Each benchmark runs end to end on a tiny net (its figures are only written to files,
+    never asserted): a default that changes the heads must not break `make bench`."""
+    import importlib
+    mod = importlib.import_module(module)
+    if hasattr(mod, "DOOR"):
+        monkeypatch.setattr(mod, "DOOR", dict(mod.DOOR, down_dims=(8, 16, 32)))
+    for name, value in (("BATCHES", (1,)), ("KS", (1, 2)), ("GAMMAS", (0.3,)), ("SOURCES", ("gaussian",))):
+        if hasattr(mod, name):
+            monkeypatch.setattr(mod, name, value)
+    figures = mod.run(tmp_path, **({"reps": 1} if module != "bench.score" else {"train_steps": 20, "n": 64}))
+    assert figures and "machine" in figures
