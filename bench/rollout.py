@@ -2,8 +2,8 @@
 unbatched loop; time per action chunk by method and K; peak memory of a 50-env evaluation.
 
 Setting: adroit-door (obs 39, action 28), window 2 / 16 / 8, the network `make demo` trains
-(the residual MLP of stages/demo.DEFAULT_SCRIPTED: width 512, 3 blocks, ~2.4M parameters
-with BRIDGeR's two heads; untrained weights time the same), one torch thread (the
+(the residual MLP of pipeline/settings.DEFAULT_SCRIPTED: width 128, 3 blocks, ~0.27M parameters
+with BRIDGeR's default head; untrained weights time the same), one torch thread (the
 evaluation's CPU default); a small temporal U-Net (down_dims 16-32-64) for comparison.
 Targets: batched K = 5 at >= half the raw env's step rate; peak memory of an evaluation over
 50 parallel envs < 4 GB.
@@ -37,7 +37,7 @@ SMALL_UNET = dict(action_dim=ACT, horizon=WINDOW.pred_horizon, cond_dim=WINDOW.o
 
 
 def _demo_net() -> tuple[str, dict]:
-    from stages.demo import DEFAULT_SCRIPTED as b  # noqa: PLC0415
+    from pipeline.settings import DEFAULT_SCRIPTED as b  # noqa: PLC0415
 
     return b.net, dict(action_dim=ACT, horizon=WINDOW.pred_horizon, cond_dim=WINDOW.obs_horizon * OBS,
                        hidden=b.hidden, depth=b.depth)

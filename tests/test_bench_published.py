@@ -63,3 +63,16 @@ def test_benchmarks_run_with_the_current_defaults(module, tmp_path, monkeypatch)
             monkeypatch.setattr(mod, name, value)
     figures = mod.run(tmp_path, **({"reps": 1} if module != "bench.score" else {"train_steps": 20, "n": 64}))
     assert figures and "machine" in figures
+
+
+def test_every_benchmark_module_builds_its_networks():
+    """The modules `make bench` runs import, and rollout's networks build from the settings they name."""
+    import importlib
+
+    from bench.__main__ import MODULES
+    for name in MODULES:
+        importlib.import_module(name)
+    from bench import rollout
+    for method in ("bridger", "ddim"):
+        for net in rollout.NETS:
+            assert rollout._policy(method, net).net is not None
