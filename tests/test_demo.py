@@ -83,9 +83,9 @@ def test_tiny_demo_end_to_end_then_skipped(workdirs, monkeypatch, relative):
     assert first.exit_code == 0, first.output
     assert "0 of" in first.output and "stages skipped" in first.output
     report, table = out / "report.md", out / "report" / "table.md"
-    for path in (report, table, out / "report" / "success_vs_steps.png", out / "stats.json"):
+    for path in (report, table, out / "report" / "success_vs_steps.png", out / "stats.json", out / "timing.json"):
         assert path.is_file(), path
-    rrd = Path(json.loads((out / "stats.json").read_text())["rerun"])
+    rrd = Path(json.loads((out / "timing.json").read_text())["rerun"])
     assert str(rrd) in first.output
     assert rrd.is_file() and rrd.stat().st_size > 0
 
@@ -173,7 +173,7 @@ def test_tiny_demo_gives_the_same_numbers_one_or_two_at_a_time(tmp_path, monkeyp
                                                    "--out", str(root / "demo")])
         assert res.exit_code == 0, res.output
         stats[workers] = json.loads((root / "demo" / "stats.json").read_text())
-    assert stats[1]["cells"] == stats[2]["cells"] and stats[1]["headline"] == stats[2]["headline"]
+    assert stats[1] == stats[2]                    # the whole stats.json (timings are in timing.json)
 
 
 def _episodes(runs: Path) -> dict[str, list]:
@@ -215,7 +215,7 @@ def test_tiny_demo_on_ray_equals_local_and_then_skips(tmp_path, monkeypatch):
         runs[executor] = _episodes(root / "runs")
         stats[executor] = json.loads((root / "demo" / "stats.json").read_text())
     assert runs["local"] and runs["local"] == runs["ray"]
-    assert stats["local"]["cells"] == stats["ray"]["cells"] and stats["local"]["headline"] == stats["ray"]["headline"]
+    assert stats["local"] == stats["ray"]          # the whole stats.json (timings are in timing.json)
 
 
 def test_unknown_executor_exits_2(workdirs):

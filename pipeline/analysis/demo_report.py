@@ -1,6 +1,6 @@
 """The demo's report: per-cell statistics (rates, standard errors over seeds and over
 episodes), the headline sentence on BRIDGeR from an informative source against DDIM at
-K <= 5, and report.md / stats.json written into the report folder."""
+K <= 5, and report.md / stats.json / timing.json written into the report folder."""
 from __future__ import annotations
 
 import math
@@ -124,7 +124,11 @@ def write_report(folder: Path, cfg, b, df: pl.DataFrame, stats: list[dict], tabl
               "episodes.parquet files listed in manifest.json.", ""]
     text = "\n".join(lines)
     (folder / "report.md").write_text(text)
-    write_json(folder / "stats.json", {"cells": stats, "headline": sentence, "comparisons": rows, **facts})
+    # stats.json: the numbers, the same wherever and however fast the run went (two runs of one
+    # config give equal files); timing.json: how it went (wall times, load, the recording's path)
+    write_json(folder / "stats.json", {"cells": stats, "headline": sentence, "comparisons": rows,
+                                       "params": facts["params"], "budget": facts["budget"]})
+    write_json(folder / "timing.json", {k: facts[k] for k in ("lines", "wall_s", "stage_wall_s", "load_avg", "rerun")})
     return sentence
 
 
