@@ -4,13 +4,7 @@ grasp_tables.py: grasp evaluations).
 
     run(ReportConfig(inputs=("door-bridger-cvae", "eval-cvae-door")))   # -> $BRIDGER_RUNS/report
 
-table.md: one section per task; rows K (0 = the bare source), columns method / source
-(/ interpolant for BRIDGeR), cells mean ± std over seeds of the per-seed success rate (the
-number of sub-tasks for Kitchen). A bare-source evaluation (method "source") fills the
-K = 0 row of every column built on that source, as the paper's k = 0 row does (DDIM's
-K = 0 is the Gaussian). Where the setting is the paper's (adroit-door trained on the human
-demonstrations), each cell also shows the paper's number for the same column and K.
-success_vs_steps.png: success against K, one line per column, one panel per task.
+The layout of table.md and success_vs_steps.png is described in pipeline/analysis/tables.py.
 """
 from __future__ import annotations
 

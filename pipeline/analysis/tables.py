@@ -5,7 +5,8 @@ table.md: one section per task; rows K (0 = the bare source), columns method / s
 number of sub-tasks for Kitchen). A bare-source evaluation (method "source") fills the
 K = 0 row of every column built on that source, as the paper's k = 0 row does (DDIM's
 K = 0 is the Gaussian). Where the setting is the paper's (adroit-door trained on the human
-demonstrations), each cell also shows the paper's number for the same column and K.
+demonstrations, or kitchen: `paper_numbers`), each cell also shows the paper's number for the
+same column and K.
 success_vs_steps.png: success against K, one line per column, one panel per task.
 """
 from __future__ import annotations
