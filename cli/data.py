@@ -48,17 +48,25 @@ def ingest(
     fps: Optional[float] = typer.Option(None, help="steps per second (default: the task's)"),
     license: Optional[str] = typer.Option(None, "--license", help="license note for meta.json"),
     overwrite: bool = typer.Option(False, help="replace an existing dataset of that name"),
+    camera: Optional[str] = typer.Option(
+        None, help="record this camera's frames (a model camera, e.g. vil_camera, or 'free'): rendered live "
+                   "for rollout:, rebuilt from the initial states for dapg: door demos (needs MUJOCO_GL=egl headless)"),
+    camera_size: str = typer.Option("128x128", help="with --camera: HEIGHTxWIDTH of the frames"),
 ) -> None:
-    """Ingest demonstrations into $BRIDGER_DATASETS/NAME (episodes.mcap, steps.parquet, meta.json)."""
+    """Ingest demonstrations into $BRIDGER_DATASETS/NAME (episodes.mcap, steps.parquet, meta.json;
+    initial_states.parquet and frames/CAMERA.parquet where there are any)."""
     ingest_stage, datasets_stage = load_stage("ingest"), load_stage("datasets")
     cfg = ingest_stage.IngestConfig(source=source, name=name, task=task, policy=policy,
                                     episodes=episodes, action_noise=action_noise, seed=seed,
-                                    obs_key=obs_key, fps=fps, license=license, overwrite=overwrite)
+                                    obs_key=obs_key, fps=fps, license=license, overwrite=overwrite,
+                                    camera=camera, camera_size=camera_size)
     with progress_bars() as start:
         folder = ingest_stage.run(cfg, progress=start)
     meta = datasets_stage.show(folder.name)
+    cams = meta.get("cameras") or {}
     console.print(f"wrote {folder}: {meta['num_episodes']} episodes, {meta['num_steps']} steps, "
-                  f"obs {meta['obs_dim']}, action {meta['action_dim']}")
+                  f"obs {meta['obs_dim']}, action {meta['action_dim']}"
+                  + "".join(f", camera {c} {v['height']}x{v['width']}" for c, v in cams.items()))
 
 
 def _mb(n: int) -> str:

@@ -37,6 +37,9 @@ def evaluate(
     rerun: bool = typer.Option(False, "--rerun", help="write rollouts.rrd (diffusion intermediates, actions, scene)"),
     rerun_episodes: int = typer.Option(2, help="with --rerun: episodes of the first seed logged at every K"),
     camera_every: int = typer.Option(0, help="with --rerun: an offscreen camera frame every N env steps (slow)"),
+    camera: Optional[str] = typer.Option(None, help="with --rerun: the camera to record (a model camera, e.g. "
+                                                    "vil_camera, or 'free'); alone it means every step"),
+    camera_size: str = typer.Option("240x320", help="with --camera: HEIGHTxWIDTH of the frames"),
     dataset: Optional[str] = typer.Option(None, help="bare sources: the dataset whose normaliser to use "
                                                      "(default: identity obs, the env's [-1, 1] actions)"),
     out: Optional[str] = typer.Option(None, help="output: name under $BRIDGER_RUNS or a path "
@@ -57,7 +60,7 @@ def evaluate(
     cfg = stage.EvalConfig(target=target, task=task, steps=_ints(steps, "--steps"), sampler=sampler,
                            episodes=episodes,
                            seeds=_ints(seeds, "--seeds"), envs=envs, env_workers=env_workers, rerun=rerun, rerun_episodes=rerun_episodes,
-                           camera_every=camera_every, dataset=dataset, out=out, device=device,
+                           camera_every=camera_every, camera=camera, camera_size=camera_size, dataset=dataset, out=out, device=device,
                            obs_horizon=obs_horizon, pred_horizon=pred_horizon, action_horizon=action_horizon,
                            torch_threads=threads, grasps=grasps,
                            splits=tuple(x for x in split.replace(" ", "").split(",") if x), overwrite=overwrite)

@@ -30,11 +30,12 @@ def _row(target, k: int, seed: int, episode: int, r: EpisodeResult) -> tuple:
 
 
 def run_episodes(target, steps, seeds, episodes: int, envs: int, device, rrd: Path | None = None,
-                 rerun_episodes: int = 0, camera_every: int = 0,
+                 rerun_episodes: int = 0, camera: tuple | None = None,
                  on_episode: Callable[[EpisodeResult], None] | None = None, first: int = 0) -> pl.DataFrame:
     """Every (K, seed, episode) of the target, one row each (COLUMNS), for episodes first ..
     first + episodes - 1. Episode e of seed s resets with s * 10000 + e, so every method meets
-    the same initial states (and a block of episodes is the same wherever it runs)."""
+    the same initial states (and a block of episodes is the same wherever it runs). `camera`
+    (CameraSpec, every N steps) adds camera frames to the logged episodes."""
     task = target.task
     rows = []
     rec = None
@@ -43,7 +44,7 @@ def run_episodes(target, steps, seeds, episodes: int, envs: int, device, rrd: Pa
 
         rec = new_rrd("bridger_eval", rrd)
         rec.send_blueprint(rollout_blueprint({f"K{k} ep{e}": f"/eval/K{k}/seed{seeds[0]}/ep{e}" for k in steps
-                                              for e in range(rerun_episodes)}, camera=camera_every > 0))
+                                              for e in range(rerun_episodes)}, camera=camera is not None))
     env_list = [task.make(episode_key(seeds[0], first + i)) for i in range(min(envs, episodes))]
     try:
         for k in steps:
@@ -55,7 +56,7 @@ def run_episodes(target, steps, seeds, episodes: int, envs: int, device, rrd: Pa
                 if rec is not None and seed == seeds[0]:
                     from pipeline.viz_rollout import RerunRolloutHook  # noqa: PLC0415
                     hook = RerunRolloutHook(rec, {episode_key(seed, e): f"/eval/K{k}/seed{seed}/ep{e}"
-                                                  for e in range(rerun_episodes)}, task.action_dim, camera_every)
+                                                  for e in range(rerun_episodes)}, task.action_dim, camera)
                 results = rollout(task, env_list, chunk_fn, target.normalizer, target.window, keys, hook=hook,
                                   on_episode=on_episode)
                 rows += [_row(target, k, seed, first + i, r) for i, r in enumerate(results)]

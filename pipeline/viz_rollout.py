@@ -12,7 +12,8 @@ Entity layout, one subtree per logged episode (`{prefix}/ep{e}`, e.g. /eval/K5/s
     scene/{palm,handle,object,target}   rr.Points3D, world frame, per env step (Adroit;
                          Kitchen: gripper, microwave, kettle, light_switch, slide_cabinet)
     scene/palm_path      rr.LineStrips3D of the palm's (or gripper's) path so far
-    camera               rr.EncodedImage (JPEG) every `camera_every` env steps (offscreen MuJoCo render)
+    camera               rr.EncodedImage (JPEG) every N env steps from the chosen camera
+                         (`--camera NAME --camera-every N`; offscreen MuJoCo render)
     result               rr.TextDocument at the episode's end
 
 Time-varying data sits on the sequence timelines `env_step` and, for chunks,
@@ -67,33 +68,17 @@ def _strips(chunk: np.ndarray) -> list[np.ndarray]:
     return [np.stack([h, chunk[:, j].astype(np.float32)], axis=1) for j in range(chunk.shape[1])]
 
 
-class Camera:
-    """Offscreen RGB frames of an env's MuJoCo scene (needs MUJOCO_GL=egl or osmesa)."""
-
-    def __init__(self, env, height: int = 240, width: int = 320):
-        import mujoco  # noqa: PLC0415
-
-        base = env.unwrapped
-        self.data = base.data
-        self.renderer = mujoco.Renderer(base.model, height, width)
-
-    def frame(self) -> np.ndarray:
-        self.renderer.update_scene(self.data)
-        return self.renderer.render()
-
-    def close(self):
-        self.renderer.close()
-
-
 class RerunRolloutHook(RolloutHook):
     """Logs the episodes in `episodes` ({key: entity path}) into `rec`."""
 
     def __init__(self, rec: rr.RecordingStream, episodes: dict[int, str], action_dim: int,
-                 camera_every: int = 0):
-        self.rec, self.paths, self.camera_every = rec, dict(episodes), int(camera_every)
+                 camera: tuple | None = None):
+        """`camera`: (CameraSpec, every N env steps), or None for no frames."""
+        self.rec, self.paths = rec, dict(episodes)
+        self.camera, self.camera_every = camera if camera is not None else (None, 0)
         self.palm_path: dict[int, list[np.ndarray]] = {}
         self.refined: dict[int, int] = {}          # intermediates logged so far, per episode
-        self.cameras: dict[int, Camera | None] = {}
+        self.cameras: dict = {}                  # episode key -> Camera, or None where none can render
         names = [f"a{j}" for j in range(action_dim)]
         for path in self.paths.values():
             rec.log(f"{path}/action", rr.SeriesLines(names=names), static=True)
@@ -159,15 +144,20 @@ class RerunRolloutHook(RolloutHook):
 
     def _log_camera(self, key, path, env):
         if key not in self.cameras:
+            from pipeline.envs.camera import Camera, CameraError  # noqa: PLC0415
+
+            spec = self.camera
             try:
-                self.cameras[key] = Camera(env)
+                self.cameras[key] = Camera(env, spec.name, spec.height, spec.width, JPEG_QUALITY)
+            except CameraError:
+                raise                     # an unknown camera name: the user's to fix
             except Exception as exc:  # no GL context here: log why, once, and go on without frames
                 self.cameras[key] = None
                 self.rec.log(f"{path}/camera_error", rr.TextDocument(f"no camera frames: {exc}"), static=True)
         cam = self.cameras[key]
         if cam is not None:
             # JPEG: an uncompressed 240 x 320 frame is 230 KB, this about a tenth of it
-            self.rec.log(f"{path}/camera", rr.Image(cam.frame()).compress(jpeg_quality=JPEG_QUALITY))
+            self.rec.log(f"{path}/camera", rr.EncodedImage(contents=cam.jpeg(), media_type="image/jpeg"))
 
     def on_end(self, key, result: EpisodeResult):
         path = self.paths[key]

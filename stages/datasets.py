@@ -14,7 +14,7 @@ dataset_folder = find_dataset
 
 
 def _size_bytes(folder: Path) -> int:
-    return sum(p.stat().st_size for p in folder.iterdir() if p.is_file())
+    return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())      # frames/ included
 
 
 def list_datasets() -> list[dict]:

@@ -62,6 +62,8 @@ class EvalConfig:
     rerun: bool = False
     rerun_episodes: int = 2
     camera_every: int = 0                         # with rerun: a camera frame every N env steps
+    camera: str | None = None                     # with rerun: that camera (default "free"; alone: every step)
+    camera_size: str = "240x320"                  # HEIGHTxWIDTH of those frames
     dataset: str | None = None                    # bare sources: the normaliser's dataset
     out: str | None = None
     device: str = "auto"
@@ -267,6 +269,21 @@ def check_config(cfg: EvalConfig) -> None:
         raise StageError(f"--episodes: at most 10000 per seed (episode keys are seed * 10000 + e), got {cfg.episodes}")
     if cfg.rerun_episodes < 0 or cfg.camera_every < 0:
         raise StageError("--rerun-episodes and --camera-every must be >= 0")
+    if (cfg.camera is not None or cfg.camera_every) and not cfg.rerun:
+        raise StageError("--camera / --camera-every record frames into rollouts.rrd: add --rerun")
+    camera_spec(cfg)
+
+
+def camera_spec(cfg: EvalConfig):
+    """The camera frames go into rollouts.rrd with (None: no frames) and how often."""
+    every = cfg.camera_every or (1 if cfg.camera is not None else 0)
+    if not every:
+        return None
+    from pipeline.data.collect import CameraSpec  # noqa: PLC0415
+    from pipeline.envs.camera import check_camera_name, parse_size  # noqa: PLC0415
+
+    height, width = parse_size(cfg.camera_size)
+    return CameraSpec(check_camera_name(cfg.camera or "free"), height, width), every
 
 
 # --- running -------------------------------------------------------------------------------
@@ -276,7 +293,7 @@ def _block(cfg: EvalConfig, first: int, count: int, rrd: Path | None, n_rrd: int
     is resolved there from its config)."""
     def run_block(device):
         target = resolve(cfg, device)
-        return run_episodes(target, target.steps, cfg.seeds, count, cfg.envs, device, rrd, n_rrd, cfg.camera_every,
+        return run_episodes(target, target.steps, cfg.seeds, count, cfg.envs, device, rrd, n_rrd, camera_spec(cfg),
                             first=first).to_dicts()
     return _with_threads(cfg, run_block)
 
@@ -350,7 +367,7 @@ def _run(cfg: EvalConfig, device: torch.device, progress, t_start: float) -> Pat
                 df = _in_workers(cfg, target, rrd, n_rrd, on_episode)
             else:
                 df = run_episodes(target, target.steps, cfg.seeds, cfg.episodes, cfg.envs, device, rrd, n_rrd,
-                                  cfg.camera_every, on_episode)
+                                  camera_spec(cfg), on_episode)
         except NonFiniteAction as exc:
             raise StageError(f"{target.run_dir or target.source_ref}: {exc}; no evaluation was written") from None
         df.write_parquet(tmp / "episodes.parquet")

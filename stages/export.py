@@ -12,7 +12,7 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from pipeline.data.dataset import MCAP_FILE, META_FILE, TABLE_FILE, load_checked_steps, load_meta
+from pipeline.data.dataset import MCAP_FILE, META_FILE, TABLE_FILE, attach_extras, load_checked_steps, load_meta
 from pipeline.data.lerobot import (DEFAULT_DATA_FILE_SIZE_IN_MB, INFO_PATH, SIDECAR_PATH,
                                    LeRobotExport, write_lerobot)
 from pipeline.data.mcap_io import read_episode_seeds
@@ -61,19 +61,23 @@ def run(cfg: ExportConfig) -> Path:
         meta = load_meta(folder)
         steps = load_checked_steps(folder, meta)
         steps.seeds = read_episode_seeds(folder / MCAP_FILE)
+        attach_extras(folder, meta, steps)
     except DataError as exc:
         raise StageError(str(exc)) from exc
     out = Path(cfg.out).expanduser()
     _check_out(out, cfg.overwrite)
     inputs = {TABLE_FILE: folder / TABLE_FILE, META_FILE: folder / META_FILE,
               MCAP_FILE: folder / MCAP_FILE}
+    inputs.update({str(p.relative_to(folder)): p for p in sorted(folder.glob("initial_states.parquet"))
+                   + sorted(folder.glob("frames/*.parquet"))})
     with output_lock(out):
         _check_out(out, cfg.overwrite)
         try:
             with atomic_dir(out, overwrite=cfg.overwrite) as tmp:
                 spec = LeRobotExport.of_dataset(meta, steps.seeds, cfg.task_text, cfg.robot_type,
                                                 cfg.data_files_size_in_mb,
-                                                {k: sha256_file(p) for k, p in inputs.items()})
+                                                {k: sha256_file(p) for k, p in inputs.items()},
+                                                initial_states=steps.initial_states)
                 write_lerobot(tmp, steps, spec)
                 _add_manifest(tmp, cfg, inputs, meta, t0)
         except DataError as exc:

@@ -2,7 +2,9 @@
 
 SOURCE is `dapg:PATH`, `minari:ID_OR_PATH`, `d4rl:PATH`, `lerobot:DIR` (a LeRobot v3.0
 dataset folder) or `rollout:TASK` (with a policy `dapg:PATH`, or `scripted`: the task's
-scripted expert, on kitchen and adroit-door). The dataset is built in a temporary folder and
+scripted expert, on kitchen and adroit-door). `--camera NAME` adds camera frames: rendered
+live during a rollout, or for the DAPG door demos rebuilt from each step's observation and
+the episode's initial state (pipeline.envs.rerender). The dataset is built in a temporary folder and
 renamed into place; any bad input raises StageError naming the file and the problem, and
 leaves nothing behind.
 """
@@ -18,7 +20,7 @@ import numpy as np
 
 from pipeline.data import readers
 from pipeline.envs.names import dimension_names
-from pipeline.data.collect import collect
+from pipeline.data.collect import CameraSpec, collect
 from pipeline.data.lerobot import read_lerobot
 from pipeline.data.dataset import build_meta, write_dataset
 from pipeline.data.steps import DataError, Steps
@@ -47,6 +49,8 @@ class IngestConfig:
     fps: float | None = None
     license: str | None = None
     overwrite: bool = False
+    camera: str | None = None           # record this camera's frames (a model camera or "free")
+    camera_size: str = "128x128"        # HEIGHTxWIDTH of those frames
 
 
 def parse_source(source: str) -> tuple[str, str]:
@@ -131,7 +135,7 @@ def _rollout_scripted(task: Task, cfg: IngestConfig, progress) -> tuple[readers.
     records when each sub-task was done; `success` marks the steps with all of them done."""
     policy, code = scripted_policy(task.name, cfg.seed)
     sigma = 0.0 if cfg.action_noise is None else float(cfg.action_noise)
-    episodes = collect(task, policy, cfg.episodes, sigma, cfg.seed, progress=progress)
+    episodes = collect(task, policy, cfg.episodes, sigma, cfg.seed, progress=progress, camera=_camera(cfg))
     prov = {"source": "rollout", "policy": "scripted", "code": str(code.resolve()), "sha256": sha256_file(code),
             "task": task.name, "env_id": task.env_id, "seed": cfg.seed, "episodes": cfg.episodes,
             "action_noise": sigma}
@@ -154,18 +158,48 @@ def _rollout(task_name: str, cfg: IngestConfig, progress) -> tuple[readers.Sourc
         raise StageError(f"{policy_path}: policy maps {policy.obs_dim} -> {policy.action_dim} "
                          f"dims; task {task.name} needs {task.obs_dim} -> {task.action_dim}")
     sigma = np.exp(policy.log_std) if cfg.action_noise is None else float(cfg.action_noise)
-    episodes = collect(task, policy.mean, cfg.episodes, sigma, cfg.seed, progress=progress)
+    episodes = collect(task, policy.mean, cfg.episodes, sigma, cfg.seed, progress=progress, camera=_camera(cfg))
     prov.update(policy=f"dapg:{prov.pop('path')}", task=task.name, env_id=task.env_id,
                 seed=cfg.seed, episodes=cfg.episodes,
                 action_noise="policy log_std" if cfg.action_noise is None else cfg.action_noise)
     return readers.SourceData(episodes, task.env_id, info={"format": "rollout"}), prov
 
 
+def _camera(cfg: IngestConfig) -> CameraSpec | None:
+    if cfg.camera is None:
+        return None
+    from pipeline.envs.camera import check_camera_name, parse_size  # noqa: PLC0415
+
+    height, width = parse_size(cfg.camera_size)
+    return CameraSpec(check_camera_name(cfg.camera), height, width)
+
+
+def _cameras(cfg: IngestConfig, kind: str, where: str, task: Task | None, data: readers.SourceData,
+             progress) -> dict:
+    """Frames for `data`'s episodes where asked (in place), and meta.json's `cameras`."""
+    spec = _camera(cfg)
+    if spec is None:
+        return data.info.get("cameras") or {}
+    if kind == "rollout":
+        return {**(data.info.get("cameras") or {}), spec.name: spec.info("live, before each step's action")}
+    if kind != "dapg":
+        raise StageError(f"--camera: frames are made for rollout: sources (rendered live) and dapg: demos "
+                         f"(rebuilt from their initial states); {kind}: has none to render from")
+    if task is None:
+        raise StageError(f"{where}: --camera needs the task (pass --task adroit-door)")
+    from pipeline.envs.rerender import HOW, rerender  # noqa: PLC0415
+
+    data.episodes, report = rerender(task, data.episodes, spec, where, progress=progress("rendering", len(data.episodes)))
+    return {spec.name: {**spec.info(HOW), "max_site_lag_m": report["max_site_lag_m"]}}
+
+
 def _build(cfg: IngestConfig, progress) -> tuple[Steps, dict]:
     kind, where = parse_source(cfg.source)
-    data, prov = _read_source(kind, where, cfg, progress)
+    _camera(cfg)                       # a bad --camera or --camera-size fails before any work
+    data, prov = _read_source(kind, where, cfg, progress("collecting", cfg.episodes) if kind == "rollout" else None)
     task = _task(cfg.task) or _task(where if kind == "rollout" else None) or \
         TASKS.get(data.info.get("task") or "") or _guess_task(kind, where, data.env_id)
+    cameras = _cameras(cfg, kind, where, task, data, progress)
     # the source's own fps (a LeRobot dataset's) before the task's default
     fps = cfg.fps if cfg.fps is not None else \
         (data.info.get("fps") or (task.fps if task else 100.0))
@@ -178,7 +212,7 @@ def _build(cfg: IngestConfig, progress) -> tuple[Steps, dict]:
         (kind == "rollout" or bool(steps.success.any()))
     meta = build_meta(steps, cfg.name, fps, prov, env_id=data.env_id or (task and task.env_id),
                       task=task.name if task else data.info.get("task"),
-                      success_labels=success_labels,
+                      success_labels=success_labels, cameras=cameras,
                       obs_names=data.info.get("obs_names") or (names and list(names[0])),
                       action_names=data.info.get("action_names") or (names and list(names[1])))
     return steps, meta
@@ -218,7 +252,7 @@ def run(cfg: IngestConfig, progress: Callable[[str, int | None], Callable[[int],
 
 def _run(cfg: IngestConfig, final: Path, progress, t0: float) -> Path:
     try:
-        steps, meta = _build(cfg, progress("collecting", cfg.episodes if cfg.source.startswith("rollout:") else None))
+        steps, meta = _build(cfg, progress)
         with atomic_dir(final, overwrite=cfg.overwrite) as tmp:
             write_dataset(tmp, steps, meta, progress=progress("writing", len(steps)))
             inputs = _manifest_inputs(meta["provenance"])

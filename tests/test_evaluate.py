@@ -244,6 +244,29 @@ def test_camera_frames_are_jpeg_on_the_env_step_timeline(workdirs):
 
 
 @pytest.mark.slow
+def test_camera_by_name_and_size(workdirs):
+    """--camera NAME alone records every step from that model camera, at --camera-size."""
+    from pipeline.envs.camera import decode_image
+
+    tiny_run(workdirs[1] / "tiny")
+    result = invoke("evaluate", "tiny", "--steps", "1", "--episodes", 1, "--seeds", "0", "--envs", 1, "--rerun",
+                    "--rerun-episodes", 1, "--camera", "vil_camera", "--camera-size", "32x48")
+    assert result.exit_code == 0, result.output
+    from rerun.chunk import RrdReader
+    steps, blobs = [], []
+    for chunk in RrdReader(str(workdirs[1] / "tiny" / "eval" / "rollouts.rrd")).stream().to_chunks():
+        if chunk.entity_path == "/eval/K1/seed0/ep0/camera":
+            b = chunk.to_record_batch()
+            steps += b.column("env_step").to_pylist()
+            blobs += [bytes(x[0]) for x in b.column("EncodedImage:blob").to_pylist()]
+    assert sorted(steps) == list(range(len(steps))) and len(steps) > 1     # every env step
+    assert decode_image(blobs[0]).shape == (32, 48, 3)
+    bad = invoke("evaluate", "tiny", "--steps", "1", "--episodes", 1, "--seeds", "0", "--rerun", "--camera", "nope",
+                 "--out", str(workdirs[1] / "bad"))
+    assert bad.exit_code == 2 and "vil_camera" in bad.output and not (workdirs[1] / "bad").exists()
+
+
+@pytest.mark.slow
 def test_env_workers_give_the_episodes_of_one_process(workdirs):
     """--env-workers 2: the episodes cut into two blocks stepped in two processes give the
     same episodes (success, sub-tasks, length; returns to float32 batch noise) in the same

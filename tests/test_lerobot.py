@@ -18,7 +18,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from pipeline.data.dataset import build_meta, load_meta, load_steps, write_dataset
+from pipeline.data.dataset import attach_extras, build_meta, load_meta, load_steps, write_dataset
 from pipeline.data.lerobot import LeRobotExport, read_lerobot, write_lerobot
 from pipeline.data.mcap_io import read_episode_seeds
 from pipeline.data.steps import Episode, Steps
@@ -28,7 +28,7 @@ OBS, ACT = 5, 3
 # what meta.json says about the data itself (name, provenance and created differ by design)
 META_KEYS = ("format_version", "env_id", "task", "fps", "obs_dim", "action_dim", "obs_names",
              "action_names", "num_episodes", "num_steps", "episode_length", "success_labels",
-             "success_rate", "stats")
+             "success_rate", "stats", "cameras", "initial_state")
 
 
 def toy_steps(lengths=(6, 1, 9, 4), fps=20, seed=0) -> Steps:
@@ -60,7 +60,8 @@ def make_dataset(root: Path, name: str, steps: Steps | None = None, fps: float =
 
 
 def same_dataset(a: Path, b: Path) -> None:
-    """steps.parquet, meta.json (what it says of the data) and the MCAP's seeds are equal."""
+    """steps.parquet, meta.json (what it says of the data), the MCAP's seeds, the initial
+    states and the camera frames (byte for byte) are equal."""
     sa, sb = load_steps(a), load_steps(b)
     assert sa.differences(sb) == []
     for name in Steps.COLUMNS:
@@ -70,6 +71,11 @@ def same_dataset(a: Path, b: Path) -> None:
     ma, mb = load_meta(a), load_meta(b)
     assert {k: ma[k] for k in META_KEYS} == {k: mb[k] for k in META_KEYS}
     assert read_episode_seeds(a / "episodes.mcap") == read_episode_seeds(b / "episodes.mcap")
+    ea, eb = attach_extras(a, ma, sa), attach_extras(b, mb, sb)
+    assert ea.frames == eb.frames
+    assert len(ea.initial_states) == len(eb.initial_states)
+    for x, y in zip(ea.initial_states, eb.initial_states):
+        assert list(x) == list(y) and all(np.array_equal(x[k], y[k]) for k in x)
 
 
 def round_trip(workdirs, tmp_path, name: str, *extra) -> tuple[Path, Path]:

@@ -5,6 +5,7 @@ action space. Episode k is reset with seed + k, so a dataset is reproducible fro
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
@@ -15,13 +16,33 @@ from pipeline.envs.registry import Task
 Policy = Callable[[np.ndarray], np.ndarray]  # obs (B, obs_dim) -> mean action (B, action_dim)
 
 
+@dataclass(frozen=True)
+class CameraSpec:
+    """Record camera `name` (a model camera or "free") at height x width, JPEG `quality`."""
+
+    name: str
+    height: int = 128
+    width: int = 128
+    quality: int = 90
+
+    def info(self, how: str) -> dict:
+        return {"height": self.height, "width": self.width, "format": "jpeg", "quality": self.quality,
+                "rendered": how}
+
+
 def rollout_episode(env, task: Task, policy: Policy, sigma: np.ndarray, rng: np.random.Generator,
-                    seed: int) -> Episode:
-    """One episode from reset(seed) until the env terminates or truncates."""
+                    seed: int, camera=None) -> Episode:
+    """One episode from reset(seed) until the env terminates or truncates. With `camera`
+    (a pipeline.envs.camera.Camera on this env), frame t is rendered before action t, so it
+    shows the scene of observation t."""
     obs, _ = env.reset(seed=seed)
+    initial = initial_state(env)
     low, high = env.action_space.low, env.action_space.high
     rec = {k: [] for k in ("obs", "act", "rew", "term", "trunc", "succ")}
+    frames = []
     while True:
+        if camera is not None:
+            frames.append(camera.jpeg())
         mean = np.asarray(policy(np.asarray(obs)[None]))[0]
         action = np.clip(mean + sigma * rng.standard_normal(mean.shape), low, high)
         next_obs, reward, terminated, truncated, info = env.step(action.astype(env.action_space.dtype))
@@ -32,22 +53,47 @@ def rollout_episode(env, task: Task, policy: Policy, sigma: np.ndarray, rng: np.
             break
     return Episode.build(np.array(rec["obs"]), np.array(rec["act"]), np.array(rec["rew"]),
                          np.array(rec["term"]), np.array(rec["trunc"]), np.array(rec["succ"]),
-                         seed=seed, where=f"rollout {task.name} seed {seed}")
+                         seed=seed, where=f"rollout {task.name} seed {seed}",
+                         frames={camera.name: frames} if camera is not None else None,
+                         initial_state=initial)
+
+
+def initial_state(env) -> dict | None:
+    """The simulator state after reset: the env's own `get_env_state()` where it has one
+    (Adroit: qpos, qvel and the object and target placements), else MuJoCo's qpos and qvel."""
+    base = env.unwrapped
+    if hasattr(base, "get_env_state"):
+        state = base.get_env_state()
+        if isinstance(state, dict):
+            return {k: np.array(v, dtype=np.float64).reshape(-1) for k, v in state.items()}
+    data = getattr(base, "data", None)
+    if data is not None and hasattr(data, "qpos"):
+        return {"qpos": np.array(data.qpos, dtype=np.float64), "qvel": np.array(data.qvel, dtype=np.float64)}
+    return None
 
 
 def collect(task: Task, policy: Policy, episodes: int, sigma: float | np.ndarray = 0.0,
-            seed: int = 0, progress: Callable[[int], None] | None = None) -> list[Episode]:
-    """`episodes` rollouts with per-dimension noise `sigma` (scalar or (action_dim,))."""
+            seed: int = 0, progress: Callable[[int], None] | None = None,
+            camera: CameraSpec | None = None) -> list[Episode]:
+    """`episodes` rollouts with per-dimension noise `sigma` (scalar or (action_dim,)); with
+    `camera`, each step's frame too. Rendering draws no random numbers, so the episodes are
+    the same with and without frames."""
     env = task.make(seed)
     rng = np.random.default_rng(seed)
     sigma = np.broadcast_to(np.asarray(sigma, dtype=np.float64), (task.action_dim,))
-    out = []
+    out, cam = [], None
     try:
+        if camera is not None:
+            from pipeline.envs.camera import Camera  # noqa: PLC0415
+
+            cam = Camera(env, camera.name, camera.height, camera.width, camera.quality)
         for k in range(episodes):
-            out.append(rollout_episode(env, task, policy, sigma, rng, seed + k))
+            out.append(rollout_episode(env, task, policy, sigma, rng, seed + k, cam))
             if progress:
                 progress(1)
     finally:
+        if cam is not None:
+            cam.close()
         env.close()
     return out
 

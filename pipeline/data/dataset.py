@@ -1,4 +1,5 @@
-"""A dataset folder: episodes.mcap + steps.parquet + meta.json, written and checked.
+"""A dataset folder: episodes.mcap + steps.parquet + meta.json, written and checked, and
+where the source has them initial_states.parquet and frames/CAMERA.parquet (pipeline.data.extras).
 
 The caller chooses the folder (a stage writes into a temporary one and renames it); nothing
 here knows where datasets live.
@@ -12,6 +13,8 @@ from typing import Callable
 
 import numpy as np
 
+from pipeline.data.extras import (INITIAL_STATES_FILE, read_frames, read_initial_states, write_frames,
+                                  write_initial_states)
 from pipeline.data.mcap_io import description_for, read_mcap, write_mcap
 from pipeline.data.steps import DataError, Steps, compute_stats, read_json
 from pipeline.data.table import read_table, write_table
@@ -22,8 +25,11 @@ FORMAT_VERSION = 1
 
 def build_meta(steps: Steps, name: str, fps: float, provenance: dict, env_id: str | None = None,
                task: str | None = None, obs_names: list[str] | None = None,
-               action_names: list[str] | None = None, success_labels: bool = True) -> dict:
-    """meta.json: identity, dims and names, counts, per-dimension statistics, provenance."""
+               action_names: list[str] | None = None, success_labels: bool = True,
+               cameras: dict | None = None) -> dict:
+    """meta.json: identity, dims and names, counts, per-dimension statistics, provenance;
+    `cameras` {name: {height, width, format, ...}} for the frames the steps carry, and
+    `initial_state` {keys, sizes} where the episodes record the state they started from."""
     lengths = np.diff(steps.episode_bounds(), axis=1)[:, 0]
     ep_success = np.logical_or.reduceat(steps.success, steps.episode_bounds()[:, 0])
     return {
@@ -36,6 +42,10 @@ def build_meta(steps: Steps, name: str, fps: float, provenance: dict, env_id: st
         "success_labels": success_labels,
         "success_rate": float(ep_success.mean()) if success_labels else None,
         "stats": compute_stats(steps),
+        "cameras": dict(cameras or {}),
+        "initial_state": ({"keys": list(steps.initial_states[0]),
+                           "sizes": [len(v) for v in steps.initial_states[0].values()]}
+                          if steps.initial_states else None),
         "provenance": provenance,
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
@@ -46,8 +56,12 @@ def write_dataset(folder: str | Path, steps: Steps, meta: dict,
     """Write the three files into `folder` (which must exist)."""
     folder = Path(folder)
     write_mcap(folder / MCAP_FILE, steps, meta["fps"], description_for(meta), progress=progress,
-               obs_names=meta.get("obs_names"))
+               obs_names=meta.get("obs_names"), cameras_info=meta.get("cameras"))
     write_table(folder / TABLE_FILE, steps)
+    if steps.initial_states:
+        write_initial_states(folder, steps.initial_states)
+    for camera in sorted(steps.frames):
+        write_frames(folder, steps, camera, (meta.get("cameras") or {}).get(camera, {}))
     (folder / META_FILE).write_text(json.dumps(meta, indent=2) + "\n")
 
 
@@ -70,6 +84,16 @@ def load_meta(folder: str | Path) -> dict:
 def load_steps(folder: str | Path) -> Steps:
     """The training table of a dataset folder."""
     return read_table(Path(folder) / TABLE_FILE)
+
+
+def attach_extras(folder: str | Path, meta: dict, steps: Steps) -> Steps:
+    """`steps` with the dataset's initial states and camera frames (meta.json's cameras)."""
+    steps.initial_states = read_initial_states(folder) or []
+    if steps.initial_states and len(steps.initial_states) != steps.num_episodes:
+        raise DataError(f"{Path(folder) / INITIAL_STATES_FILE}: {len(steps.initial_states)} rows for "
+                        f"{steps.num_episodes} episodes")
+    steps.frames = {cam: read_frames(folder, cam, steps) for cam in sorted(meta.get("cameras") or {})}
+    return steps
 
 
 def load_checked_steps(folder: str | Path, meta: dict) -> Steps:
@@ -153,4 +177,33 @@ def verify_dataset(folder: str | Path) -> list[str]:
     if float(description.get("fps", "nan")) != meta.get("fps"):
         problems.append(f"meta.json fps {meta.get('fps')} != {MCAP_FILE} fps {description.get('fps')}")
     problems += _stats_differences(meta.get("stats", {}), compute_stats(from_mcap))
-    return problems
+    return problems + _extras_differences(folder, meta, from_mcap, table)
+
+
+def _extras_differences(folder: Path, meta: dict, from_mcap: Steps, table: Steps) -> list[str]:
+    """Initial states and camera frames: the Parquet files against the MCAP's channels."""
+    out = []
+    states = read_initial_states(folder)
+    if bool(states) != bool(meta.get("initial_state")) or bool(states) != bool(from_mcap.initial_states):
+        out.append(f"initial states: meta.json {'lists' if meta.get('initial_state') else 'lists none'}, "
+                   f"{INITIAL_STATES_FILE} {'present' if states else 'absent'}, episodes.mcap "
+                   f"{'has' if from_mcap.initial_states else 'has no'} /episode/initial_state")
+    elif states:
+        same = len(states) == len(from_mcap.initial_states) == table.num_episodes and all(
+            list(a) == list(b) and all(np.array_equal(a[k], b[k]) for k in a)
+            for a, b in zip(states, from_mcap.initial_states))
+        if not same:
+            out.append(f"{INITIAL_STATES_FILE} vs {MCAP_FILE}: the initial states differ")
+    cameras = sorted(meta.get("cameras") or {})
+    if cameras != sorted(from_mcap.frames):
+        out.append(f"cameras: meta.json lists {cameras}, {MCAP_FILE} has {sorted(from_mcap.frames)}")
+    for cam in cameras:
+        try:
+            frames = read_frames(folder, cam, table)
+        except DataError as exc:
+            out.append(str(exc))
+            continue
+        if frames != from_mcap.frames.get(cam):
+            n = sum(a != b for a, b in zip(frames, from_mcap.frames.get(cam, [])))
+            out.append(f"frames/{cam}.parquet vs {MCAP_FILE}: {n or 'the number of'} frames differ")
+    return out

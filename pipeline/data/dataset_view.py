@@ -10,10 +10,15 @@ plot. This recording instead logs, per episode `/episodes/ep{e:03d}`:
     success       rr.Scalars (0/1), where the dataset has success labels
     start         rr.TextLog at the episode's first step: its index, length, seed, return
 
+and, for each camera the dataset has, `/cameras/NAME` (rr.EncodedImage, the JPEG bytes as
+stored) on `dataset_time` only: one entity for all episodes, so the image view shows the
+frame of the step under the cursor;
+
 on two timelines: `frame_index` (the step within its episode: episodes overlay, to compare
 them) and `dataset_time` (a duration: episodes laid end to end one step, 1/fps, apart, the
 MCAP's log time, so scrubbing it walks the whole dataset and each TextLog marks a boundary).
-A blueprint opens with observation, action and reward/success plots on `dataset_time`.
+A blueprint opens with observation, action and reward/success plots on `dataset_time`
+(and an image view per camera).
 """
 from __future__ import annotations
 
@@ -23,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.data.dataset import load_meta, load_steps
+from pipeline.data.extras import read_frames
 from pipeline.data.mcap_io import read_episode_seeds
 
 FRAME_TIMELINE = "frame_index"
@@ -75,11 +81,20 @@ def write_dataset_view(folder: str | Path, path: str | Path, episodes: int | Non
                 f"episode {e}: {n} steps, seed {seed if seed is not None else 'unknown'}, "
                 f"return {float(steps.reward[s:t].sum()):.2f}"
                 + (f", success {bool(steps.success[s:t].any())}" if meta.get("success_labels") else "")))
+        cameras = sorted(meta.get("cameras") or {})
+        end = int(bounds[-1][1]) if len(bounds) else 0
+        clock = np.arange(end) / fps
+        for cam in cameras:
+            frames = read_frames(folder, cam, steps)[:end]
+            rec.send_columns(f"/cameras/{cam}", indexes=[rr.TimeColumn(TIME_TIMELINE, duration=clock)],
+                             columns=rr.EncodedImage.columns(blob=frames, media_type=["image/jpeg"] * len(frames)))
         views = [rrb.TimeSeriesView(name="observation", contents="/episodes/**/observation"),
                  rrb.TimeSeriesView(name="action", contents="/episodes/**/action"),
                  rrb.Vertical(rrb.TimeSeriesView(name="reward & success",
                                                  contents=["/episodes/**/reward", "/episodes/**/success"]),
                               rrb.TextLogView(name="episodes", contents="/episodes/**/start"))]
+        if cameras:
+            views.insert(0, rrb.Vertical(*[rrb.Spatial2DView(name=cam, origin=f"/cameras/{cam}") for cam in cameras]))
         rec.send_blueprint(rrb.Blueprint(rrb.Horizontal(*views), rrb.TimePanel(timeline=TIME_TIMELINE),
                                          collapse_panels=False))
     finally:

@@ -4,6 +4,7 @@ files, so that Foxglove's 3D panel (and any reader of those schemas) shows the g
     schema = descriptor_set(PointCloud)             # the FileDescriptorSet an MCAP schema holds
     groups = keypoint_groups(meta["obs_names"])     # [("palm", (i_x, i_y, i_z)), ...]
     data = point_cloud(t_ns, xyz, "world")          # one serialised foxglove.PointCloud
+    data = compressed_image(t_ns, jpeg, "vil_camera", "jpeg")   # one foxglove.CompressedImage
 
 Key points come from the observation's own names: a triple `P_x`, `P_y`, `P_z` is the world
 position of P (the Adroit names of pipeline/envs/names.py: palm, handle, object, target,
@@ -12,13 +13,14 @@ pen); differences (`*_minus_*`), axes and velocities are not positions and are l
 from __future__ import annotations
 
 import numpy as np
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
 from google.protobuf import descriptor_pb2
 
-__all__ = ["FrameTransforms", "PointCloud", "PosesInFrame", "descriptor_set", "keypoint_groups", "point_cloud",
+__all__ = ["CompressedImage", "FrameTransforms", "compressed_image", "PointCloud", "PosesInFrame", "descriptor_set", "keypoint_groups", "point_cloud",
            "stamp"]
 
 _NOT_POSITIONS = ("minus", "axis", "vel")
@@ -73,3 +75,11 @@ def point_cloud(t_ns: int, xyz: np.ndarray, frame_id: str) -> bytes:
         pc.fields.add(name=axis, offset=4 * k, type=PackedElementField.FLOAT32)
     pc.data = np.ascontiguousarray(xyz, dtype="<f4").tobytes()
     return pc.SerializeToString()
+
+
+def compressed_image(t_ns: int, data: bytes, frame_id: str, fmt: str = "jpeg") -> bytes:
+    """A foxglove.CompressedImage holding the encoded image `data` ("jpeg", "png", ...)."""
+    img = CompressedImage()
+    stamp(img, t_ns)
+    img.frame_id, img.data, img.format = frame_id, data, fmt
+    return img.SerializeToString()

@@ -49,6 +49,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from pipeline.data.extras import image_array, image_bytes
 from pipeline.data.readers import SourceData
 from pipeline.data.steps import DataError, Episode, Steps, read_json
 
@@ -64,6 +65,7 @@ EPISODES_PATH = f"{EPISODES_DIR}/{CHUNK_FILE_PATTERN}.parquet"
 QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)   # compute_stats.DEFAULT_QUANTILES -> q01 ... q99
 
 OBS, ACTION = "observation.state", "action"
+IMAGES = "observation.images."          # + camera name: an image feature (utils.py OBS_IMAGES)
 REWARD, DONE, TERMINATED, TRUNCATED, SUCCESS = ("next.reward", "next.done", "next.terminated",
                                                 "next.truncated", "next.success")
 # LeRobot's DEFAULT_FEATURES, added after the dataset's own features.
@@ -81,8 +83,10 @@ SIDECAR_FORMAT = "bridger-lerobot-export"
 # --- writing ----------------------------------------------------------------------------
 
 def features_for(obs_dim: int, action_dim: int, obs_names: list[str] | None = None,
-                 action_names: list[str] | None = None, success: bool = True) -> dict:
-    """info.json `features` for a dataset of these dims."""
+                 action_names: list[str] | None = None, success: bool = True,
+                 cameras: dict | None = None) -> dict:
+    """info.json `features` for a dataset of these dims; each camera {name: {height, width}}
+    an `observation.images.NAME` image feature (dtype "image", shape [H, W, 3])."""
     scalar = lambda dtype: {"dtype": dtype, "shape": [1], "names": None}  # noqa: E731
     out = {OBS: {"dtype": "float32", "shape": [obs_dim], "names": obs_names},
            ACTION: {"dtype": "float32", "shape": [action_dim], "names": action_names},
@@ -90,11 +94,16 @@ def features_for(obs_dim: int, action_dim: int, obs_names: list[str] | None = No
            TRUNCATED: scalar("bool")}
     if success:
         out[SUCCESS] = scalar("bool")
+    for cam, spec in sorted((cameras or {}).items()):
+        out[IMAGES + cam] = {"dtype": "image", "shape": [int(spec["height"]), int(spec["width"]), 3],
+                             "names": ["height", "width", "channels"]}
     return {**out, **DEFAULT_FEATURES}
 
 
 def _hf_feature(ft: dict) -> dict:
     """The `datasets` feature JSON of a LeRobot feature (get_hf_features_from_features)."""
+    if ft["dtype"] == "image":
+        return {"_type": "Image"}
     value = {"dtype": ft["dtype"], "_type": "Value"}
     if list(ft["shape"]) == [1]:
         return value
@@ -110,10 +119,14 @@ def _frame_columns(steps: Steps, features: dict) -> dict[str, np.ndarray]:
             "frame_index": steps.frame_index.astype(np.int64),
             "episode_index": steps.episode_index.astype(np.int64),
             "index": np.arange(n, dtype=np.int64), "task_index": np.zeros(n, np.int64)}
+    for cam, frames in steps.frames.items():
+        cols[IMAGES + cam] = frames
     return {k: cols[k] for k in features}
 
 
-def _arrow_column(x: np.ndarray, ft: dict) -> pa.Array:
+def _arrow_column(x, ft: dict) -> pa.Array:
+    if ft["dtype"] == "image":          # the Hugging Face Image struct: {bytes, path}
+        return image_array(list(x))
     typ = _ARROW[ft["dtype"]]
     if list(ft["shape"]) == [1]:
         return pa.array(np.asarray(x).reshape(-1), type=typ)
@@ -145,6 +158,27 @@ def feature_stats(x: np.ndarray) -> dict[str, list]:
     for q, value in zip(QUANTILES, np.quantile(v, QUANTILES, axis=0)):
         out[f"q{int(round(q * 100)):02d}"] = value.tolist()
     return out
+
+
+def image_stats(frames: list[bytes]) -> dict[str, list]:
+    """Per-channel statistics of encoded RGB frames as LeRobot keeps them for image features:
+    pixel values scaled to [0, 1], each statistic of shape (3, 1, 1); over every pixel of
+    every frame (LeRobot samples frames), exact quantiles; count is the number of frames."""
+    from pipeline.envs.camera import decode_image  # noqa: PLC0415
+
+    if not frames:
+        raise DataError("image statistics of no frames")
+    x = np.stack([decode_image(b) for b in frames]).reshape(-1, 3).astype(np.float64) / 255.0
+    shape = lambda v: [[[float(c)]] for c in v]  # noqa: E731
+    out = {"min": shape(x.min(0)), "max": shape(x.max(0)), "mean": shape(x.mean(0)),
+           "std": shape(x.std(0)), "count": [len(frames)]}
+    for q, value in zip(QUANTILES, np.quantile(x, QUANTILES, axis=0)):
+        out[f"q{int(round(q * 100)):02d}"] = shape(value)
+    return out
+
+
+def _stats(x, ft: dict) -> dict[str, list]:
+    return image_stats(list(x)) if ft["dtype"] == "image" else feature_stats(x)
 
 
 def _update_chunk_file(chunk: int, file: int, chunks_size: int) -> tuple[int, int]:
@@ -206,6 +240,7 @@ class LeRobotExport:
     action_names: list[str] | None = None
     success_labels: bool = True
     robot_type: str | None = None
+    cameras: dict = field(default_factory=dict)   # {name: {height, width, ...}}: image features
     sidecar: dict = field(default_factory=dict)   # meta/bridger.json
     chunks_size: int = DEFAULT_CHUNK_SIZE
     data_files_size_in_mb: float = DEFAULT_DATA_FILE_SIZE_IN_MB
@@ -213,15 +248,20 @@ class LeRobotExport:
     @classmethod
     def of_dataset(cls, meta: dict, seeds: list, task_text: str | None = None, robot_type: str | None = None,
                    data_files_size_in_mb: float = DEFAULT_DATA_FILE_SIZE_IN_MB,
-                   source_sha256: dict | None = None) -> "LeRobotExport":
+                   source_sha256: dict | None = None, initial_states: list | None = None) -> "LeRobotExport":
         """The export of a dataset with this meta.json and these reset seeds; what LeRobot has no
-        field for (env id, our task name, seeds, provenance) goes to meta/bridger.json."""
+        field for (env id, our task name, seeds, initial states, how the frames were made,
+        provenance) goes to meta/bridger.json."""
         labels = bool(meta.get("success_labels", True))
         return cls(fps=meta["fps"], task=task_text or meta.get("task") or meta.get("env_id") or meta["name"],
                    obs_names=meta.get("obs_names"), action_names=meta.get("action_names"), success_labels=labels,
                    robot_type=robot_type, data_files_size_in_mb=data_files_size_in_mb,
+                   cameras=dict(meta.get("cameras") or {}),
                    sidecar={"name": meta["name"], "env_id": meta.get("env_id"), "task": meta.get("task"),
                             "seeds": seeds, "success_labels": labels, "provenance": meta.get("provenance"),
+                            "cameras": dict(meta.get("cameras") or {}),
+                            "initial_states": [{k: np.asarray(v).tolist() for k, v in s.items()}
+                                               for s in initial_states] if initial_states else None,
                             "source_sha256": source_sha256 or {}})
 
 
@@ -242,8 +282,11 @@ def write_lerobot(folder: str | Path, steps: Steps, spec: LeRobotExport) -> dict
                              (spec.action_names, steps.action_dim, "action_names")):
         if names is not None and len(names) != dim:
             raise DataError(f"{folder}: {what} has {len(names)} names for {dim} dims")
+    if sorted(spec.cameras) != sorted(steps.frames):
+        raise DataError(f"{folder}: the export lists cameras {sorted(spec.cameras)}, the steps carry "
+                        f"frames of {sorted(steps.frames)}")
     features = features_for(steps.obs_dim, steps.action_dim, spec.obs_names, spec.action_names,
-                            success=spec.success_labels or bool(steps.success.any()))
+                            success=spec.success_labels or bool(steps.success.any()), cameras=spec.cameras)
     table = _frame_table(steps, features)
     cols = _frame_columns(steps, features)
     bounds = steps.episode_bounds()
@@ -263,12 +306,12 @@ def write_lerobot(folder: str | Path, steps: Steps, spec: LeRobotExport) -> dict
                "data/chunk_index": chunk, "data/file_index": file,
                "dataset_from_index": start, "dataset_to_index": end}
         for key, x in cols.items():
-            for stat, value in feature_stats(x[start:end]).items():
+            for stat, value in _stats(x[start:end], features[key]).items():
                 row[f"stats/{key}/{stat}"] = value
         rows.append(row)
     _write_episodes(folder, rows, spec)
     _write_parquet(folder / TASKS_PATH, [_tasks_table([spec.task])])
-    stats = {key: feature_stats(x) for key, x in cols.items()}
+    stats = {key: _stats(x, features[key]) for key, x in cols.items()}
     info = {
         "codebase_version": CODEBASE_VERSION, "robot_type": spec.robot_type,
         "total_episodes": steps.num_episodes, "total_frames": len(steps), "total_tasks": 1,
@@ -310,6 +353,8 @@ def _episodes_schema(row: dict) -> pa.Schema:
             fields.append(pa.field(key, pa.list_(pa.string())))
         elif key.endswith("/count"):
             fields.append(pa.field(key, pa.list_(pa.int64())))
+        elif key.startswith("stats/") and value and isinstance(value[0], list):
+            fields.append(pa.field(key, pa.list_(pa.list_(pa.list_(pa.float64())))))   # image: (3, 1, 1)
         elif key.startswith("stats/"):
             fields.append(pa.field(key, pa.list_(pa.float64())))
         else:
@@ -474,7 +519,9 @@ def _sha256(path: Path) -> str:
 def read_lerobot(folder: str | Path) -> SourceData:
     """The episodes of a LeRobot v3.0 dataset folder: `observation.state` and `action`, with
     `next.reward` (else 0), `next.terminated` (else `next.done` and not `next.truncated`),
-    `next.truncated` and `next.success` where present; image and video features are not read.
+    `next.truncated` and `next.success` where present, and each 3-channel image feature
+    `observation.images.NAME` (encoded bytes in the data files) as camera NAME's frames;
+    video features are not read (listed in `skipped_features`).
     `info` carries fps, names, whether success is labelled, the task texts, the files read
     and their sha256, and our meta/bridger.json where the folder is one of our exports.
     DataError names the file and the problem."""
@@ -494,8 +541,13 @@ def read_lerobot(folder: str | Path) -> SourceData:
                       ("total_frames", sum(r["length"] for r in meta_rows))):
         if key in info and info[key] != have:
             raise DataError(f"{info_path}: {key} is {info[key]}, the episode metadata has {have}")
+    images = sorted(k for k, ft in features.items() if isinstance(ft, dict) and ft.get("dtype") == "image"
+                    and isinstance(ft.get("shape"), list) and ft["shape"][-1:] == [3] and k.startswith(IMAGES))
     wanted = [c for c in (OBS, ACTION, REWARD, DONE, TERMINATED, TRUNCATED, SUCCESS, "timestamp",
-                          "frame_index", "episode_index", "index") if c in features]
+                          "frame_index", "episode_index", "index") if c in features] + images
+    states = side.get("initial_states") if isinstance(side.get("initial_states"), list) else None
+    if states is not None and len(states) != len(meta_rows):
+        raise DataError(f"{folder / SIDECAR_PATH}: {len(states)} initial states for {len(meta_rows)} episodes")
     tables: dict[Path, pa.Table] = {}
     runs: dict[Path, dict[int, list[tuple[int, int]]]] = {}
     episodes = []
@@ -541,7 +593,9 @@ def read_lerobot(folder: str | Path) -> SourceData:
         episodes.append(Episode.build(
             _vectors(t.column(OBS), obs_dim, OBS, path), _vectors(t.column(ACTION), act_dim, ACTION, path),
             _scalars(t, REWARD, path), term, trunc, _scalars(t, SUCCESS, path),
-            seed=seeds[e] if seeds is not None else None, where=where))
+            seed=seeds[e] if seeds is not None else None, where=where,
+            initial_state=states[e] if states is not None else None,
+            frames={k[len(IMAGES):]: image_bytes(t.column(k), path, k) for k in images}))
     if not episodes:
         raise DataError(f"{folder / EPISODES_DIR}: holds no episodes")
     read = [info_path, *meta_files, *sorted(tables)]
@@ -556,10 +610,18 @@ def read_lerobot(folder: str | Path) -> SourceData:
         "success_labels": side["success_labels"] if isinstance(side.get("success_labels"), bool)
         else SUCCESS in features, "task": side.get("task"), "tasks": tasks,
         "robot_type": info.get("robot_type"), "origin": side.get("provenance"),
+        "cameras": {k[len(IMAGES):]: (side.get("cameras") or {}).get(k[len(IMAGES):]) or {
+            "height": features[k]["shape"][0], "width": features[k]["shape"][1],
+            "format": _image_format(episodes[0].frames[k[len(IMAGES):]][0]), "rendered": "read from LeRobot"}
+            for k in images},
         "license": (side.get("provenance") or {}).get("license"),
         "skipped_features": sorted(k for k, ft in features.items()
                                    if k not in wanted and k != "task_index"),
         "files": hashes, "sha256": digest.hexdigest(), "folder": str(folder.resolve())})
+
+
+def _image_format(data: bytes) -> str:
+    return "jpeg" if data[:3] == b"\xff\xd8\xff" else "png" if data[:8] == b"\x89PNG\r\n\x1a\n" else "unknown"
 
 
 __all__ = ["CODEBASE_VERSION", "LeRobotExport", "feature_stats", "features_for", "read_lerobot",

@@ -6,6 +6,11 @@ indexes and a summary. Log time is dataset time: episodes are laid end to end, o
 (1/fps) apart, so every timeline is monotonic; the time within an episode is
 `frame_index / fps`, the Parquet table's `timestamp`. An MCAP metadata record named
 `bridger` carries the dataset description (fps, dims, env id) as strings.
+
+Where the dataset has them, `/episode/initial_state` (bridger.InitialState, at each
+episode's first step) holds the state it started from, and `/camera/NAME`
+(foxglove.CompressedImage, frame_id NAME, format "jpeg") one frame a step, logged at the
+step's time, so Foxglove's Image panel and Rerun show them next to the plots.
 """
 from __future__ import annotations
 
@@ -55,11 +60,26 @@ def _episode_messages(steps: Steps, bounds: np.ndarray) -> list[bytes]:
 
 
 KEYPOINTS_TOPIC = "/scene/keypoints"
+INITIAL_STATE_TOPIC = "/episode/initial_state"
+CAMERA_PREFIX = "/camera/"
+
+
+def _initial_state_message(e: int, state: dict) -> bytes:
+    return proto.InitialState(episode_index=e, keys=list(state), sizes=[len(v) for v in state.values()],
+                              values=np.concatenate(list(state.values())).tolist()).SerializeToString()
+
+
+def _initial_state_dict(msg) -> dict:
+    out, at = {}, 0
+    for key, size in zip(msg.keys, msg.sizes):
+        out[key] = np.asarray(msg.values[at:at + size], dtype=np.float64)
+        at += size
+    return out
 
 
 def write_mcap(path: str | Path, steps: Steps, fps: float, description: dict[str, str],
                progress: Callable[[int], None] | None = None, chunk_size: int = 1 << 20,
-               obs_names: list[str] | None = None) -> None:
+               obs_names: list[str] | None = None, cameras_info: dict | None = None) -> None:
     """Write `steps` to `path`. `description` goes into the `bridger` metadata record.
     Where `obs_names` name world positions (P_x, P_y, P_z), a `/scene/keypoints` channel
     (foxglove.PointCloud, frame "world", one message a step) carries them for Foxglove's 3D
@@ -67,7 +87,8 @@ def write_mcap(path: str | Path, steps: Steps, fps: float, description: dict[str
 
     `progress(n)` is called with the number of rows written since the last call.
     """
-    from pipeline.data.foxglove import PointCloud, descriptor_set, keypoint_groups, point_cloud  # noqa: PLC0415
+    from pipeline.data.foxglove import (CompressedImage, PointCloud, compressed_image, descriptor_set,  # noqa: PLC0415
+                                        keypoint_groups, point_cloud)
 
     groups = keypoint_groups(obs_names)
     cols = [i for _, triple in groups for i in triple]
@@ -88,12 +109,29 @@ def write_mcap(path: str | Path, steps: Steps, fps: float, description: dict[str
             ids[KEYPOINTS_TOPIC] = writer.register_channel(
                 topic=KEYPOINTS_TOPIC, message_encoding="protobuf", schema_id=sid,
                 metadata={"frame": "world", "points": ",".join(name for name, _ in groups)})
+        if steps.initial_states:
+            sid = writer.register_schema(name=f"{proto.PACKAGE}.InitialState", encoding="protobuf",
+                                         data=proto.file_descriptor_set())
+            ids[INITIAL_STATE_TOPIC] = writer.register_channel(
+                topic=INITIAL_STATE_TOPIC, message_encoding="protobuf", schema_id=sid, metadata={})
+        cameras = sorted(steps.frames)
+        formats = {cam: str(((cameras_info or {}).get(cam) or {}).get("format", "jpeg")) for cam in cameras}
+        if cameras:
+            sid = writer.register_schema(name="foxglove.CompressedImage", encoding="protobuf",
+                                         data=descriptor_set(CompressedImage))
+            for cam in cameras:
+                ids[CAMERA_PREFIX + cam] = writer.register_channel(
+                    topic=CAMERA_PREFIX + cam, message_encoding="protobuf", schema_id=sid,
+                    metadata={"frame": cam, "format": formats[cam]})
         writer.add_metadata(METADATA_NAME, {k: str(v) for k, v in description.items()})
         starts = set(bounds[:, 0].tolist())
         for r in range(len(steps)):
             t, e, i = times[r], ep_idx[r], frame[r]
             if r in starts:
                 writer.add_message(ids["/episode"], t, ep_msgs[e], t, sequence=e)
+                if steps.initial_states:
+                    writer.add_message(ids[INITIAL_STATE_TOPIC], t,
+                                       _initial_state_message(e, steps.initial_states[e]), t, sequence=e)
             writer.add_message(ids["/observation"], t, proto.Observation(
                 episode_index=e, frame_index=i, values=obs[r]).SerializeToString(), t, sequence=r)
             writer.add_message(ids["/action"], t, proto.Action(
@@ -104,6 +142,9 @@ def write_mcap(path: str | Path, steps: Steps, fps: float, description: dict[str
             if groups:
                 xyz = steps.observation[r, cols].reshape(len(groups), 3)
                 writer.add_message(ids[KEYPOINTS_TOPIC], t, point_cloud(t, xyz, "world"), t, sequence=r)
+            for cam in cameras:
+                writer.add_message(ids[CAMERA_PREFIX + cam], t,
+                                   compressed_image(t, steps.frames[cam][r], cam, formats[cam]), t, sequence=r)
             if progress and (r + 1) % 1000 == 0:
                 progress(1000)
         writer.finish()
@@ -113,11 +154,21 @@ def write_mcap(path: str | Path, steps: Steps, fps: float, description: dict[str
 
 def _decode_all(path: Path) -> tuple[dict[str, list], dict[str, str]]:
     """Decode every message, grouped by topic, and the `bridger` metadata record."""
+    from pipeline.data.foxglove import CompressedImage  # noqa: PLC0415
+
     classes = {topic: getattr(proto, name) for topic, name in CHANNELS.items()}
     by_topic: dict[str, list] = {topic: [] for topic in CHANNELS}
+    by_topic[INITIAL_STATE_TOPIC] = []
     with open(path, "rb") as f:
         reader = make_reader(f)
         for schema, channel, message in reader.iter_messages(log_time_order=False):
+            if channel.topic == INITIAL_STATE_TOPIC:
+                by_topic[INITIAL_STATE_TOPIC].append(proto.InitialState.FromString(message.data))
+                continue
+            if channel.topic.startswith(CAMERA_PREFIX):
+                img = CompressedImage.FromString(message.data)
+                by_topic.setdefault(channel.topic, []).append((message.log_time, img.data))
+                continue
             if channel.topic not in classes:
                 continue
             want = f"{proto.PACKAGE}.{CHANNELS[channel.topic]}"
@@ -183,6 +234,12 @@ def read_mcap(path: str | Path) -> tuple[Steps, dict[str, str]]:
         success=np.array([m.success for m in step_m], dtype=bool),
         seeds=[int(m.seed) if m.has_seed else None for m in ep_m])
     _check_episodes(steps, ep_m, path)
+    states = sorted(by_topic[INITIAL_STATE_TOPIC], key=lambda m: m.episode_index)
+    steps.initial_states = [_initial_state_dict(m) for m in states]
+    for topic, frames in by_topic.items():
+        if topic.startswith(CAMERA_PREFIX):
+            frames.sort(key=lambda x: x[0])         # log time: one step, 1/fps, apart
+            steps.frames[topic[len(CAMERA_PREFIX):]] = [data for _t, data in frames]
     return steps, meta
 
 

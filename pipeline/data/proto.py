@@ -8,6 +8,8 @@ reflection.
   bridger.Action       /action       episode_index, frame_index, values (action_dim floats)
   bridger.StepResult   /step         episode_index, frame_index, reward, terminated, truncated, success
   bridger.EpisodeStart /episode      episode_index, num_steps, seed, has_seed
+  bridger.InitialState /episode/initial_state   episode_index, keys, sizes, values: the
+                       state the episode started from, key i's sizes[i] values in order
 """
 from __future__ import annotations
 
@@ -18,7 +20,8 @@ FILE_NAME = "bridger/episodes.proto"
 
 _F = descriptor_pb2.FieldDescriptorProto
 _TYPES = {"uint32": _F.TYPE_UINT32, "uint64": _F.TYPE_UINT64, "float": _F.TYPE_FLOAT,
-          "double": _F.TYPE_DOUBLE, "bool": _F.TYPE_BOOL, "int64": _F.TYPE_INT64}
+          "double": _F.TYPE_DOUBLE, "bool": _F.TYPE_BOOL, "int64": _F.TYPE_INT64,
+          "string": _F.TYPE_STRING}
 
 # message name -> [(field name, type, repeated)], field numbers in order from 1.
 MESSAGES: dict[str, list[tuple[str, str, bool]]] = {
@@ -31,6 +34,8 @@ MESSAGES: dict[str, list[tuple[str, str, bool]]] = {
                    ("truncated", "bool", False), ("success", "bool", False)],
     "EpisodeStart": [("episode_index", "uint32", False), ("num_steps", "uint32", False),
                      ("seed", "int64", False), ("has_seed", "bool", False)],
+    "InitialState": [("episode_index", "uint32", False), ("keys", "string", True),
+                     ("sizes", "uint32", True), ("values", "double", True)],
 }
 
 
@@ -57,6 +62,7 @@ Observation = _message_class("Observation")
 Action = _message_class("Action")
 StepResult = _message_class("StepResult")
 EpisodeStart = _message_class("EpisodeStart")
+InitialState = _message_class("InitialState")
 
 
 def file_descriptor_set() -> bytes:

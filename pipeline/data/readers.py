@@ -44,7 +44,9 @@ LICENSES = {
 # --- DAPG demonstration pickles -------------------------------------------------------
 
 def read_dapg_demos(path: str | Path) -> SourceData:
-    """A list of dicts with `observations` (T, O), `actions` (T, A) and `rewards` (T,)."""
+    """A list of dicts with `observations` (T, O), `actions` (T, A) and `rewards` (T,); the
+    `init_state_dict` each human demo starts from (qpos, qvel and the task's object placement,
+    e.g. door_body_pos) is kept as the episode's initial state, so a demo can be re-rendered."""
     path = Path(path)
     demos = safe_load(path)
     if not isinstance(demos, list) or not all(isinstance(d, dict) for d in demos):
@@ -54,8 +56,11 @@ def read_dapg_demos(path: str | Path) -> SourceData:
         missing = {"observations", "actions"} - demo.keys()
         if missing:
             raise DataError(f"{path}: episode {i} lacks {sorted(missing)}")
+        init = demo.get("init_state_dict")
+        if init is not None and not isinstance(init, dict):
+            raise DataError(f"{path}: episode {i}: init_state_dict is a {type(init).__name__}, not a dict")
         episodes.append(Episode.build(demo["observations"], demo["actions"], demo.get("rewards"),
-                                      where=f"{path}: episode {i}"))
+                                      where=f"{path}: episode {i}", initial_state=init))
     return SourceData(episodes, info={"format": "dapg-pickle"})
 
 

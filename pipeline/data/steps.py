@@ -34,7 +34,10 @@ class Episode:
     """One demonstration. T steps: observation_t, the action taken in it, what followed.
 
     observation (T, obs_dim), action (T, action_dim), reward (T,), terminated (T,),
-    truncated (T,), success (T,). `seed` is the env reset seed when known.
+    truncated (T,), success (T,). `seed` is the env reset seed when known; `initial_state`
+    the simulator state the episode started from when the source recorded it (the DAPG
+    demos' `init_state_dict`: qpos, qvel, ...; 1-D float64 arrays); `frames` camera name ->
+    T encoded images (JPEG bytes), frame t showing the scene of observation t.
     """
 
     observation: np.ndarray
@@ -44,10 +47,13 @@ class Episode:
     truncated: np.ndarray
     success: np.ndarray
     seed: int | None = None
+    initial_state: dict | None = None
+    frames: dict = field(default_factory=dict)
 
     @classmethod
     def build(cls, observation, action, reward=None, terminated=None, truncated=None,
-              success=None, seed: int | None = None, where: str = "episode") -> "Episode":
+              success=None, seed: int | None = None, where: str = "episode",
+              initial_state: dict | None = None, frames: dict | None = None) -> "Episode":
         """Coerce arrays to their dtypes, fill what the source lacks, and validate.
 
         A missing reward is 0, missing flags are False except `truncated` on the last step
@@ -66,7 +72,8 @@ class Episode:
                  reward=np.zeros(t) if reward is None else np.asarray(reward),
                  terminated=np.asarray(terminated), truncated=np.asarray(truncated),
                  success=np.zeros(t, bool) if success is None else np.asarray(success),
-                 seed=seed)
+                 seed=seed, initial_state=_initial_state(initial_state, where),
+                 frames=_frames(frames, t, where))
         ep.validate(where)
         with np.errstate(over="ignore"):        # an overflow is reported just below, by name
             ep.observation = ep.observation.astype(np.float32)
@@ -110,6 +117,35 @@ class Episode:
                                 f"(first at step {row})")
 
 
+def _initial_state(state: dict | None, where: str) -> dict | None:
+    """{key: 1-D finite float64 array}, keys in the source's order."""
+    if state is None:
+        return None
+    if not isinstance(state, dict) or not state:
+        raise DataError(f"{where}: the initial state must be a non-empty dict of arrays, got {type(state).__name__}")
+    out = {}
+    for key, value in state.items():
+        try:
+            arr = np.asarray(value, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            raise DataError(f"{where}: initial state {key!r} is not numeric") from None
+        if not isinstance(key, str) or not key or not np.isfinite(arr).all():
+            raise DataError(f"{where}: initial state {key!r} must be a named array of finite numbers")
+        out[key] = arr
+    return out
+
+
+def _frames(frames: dict | None, t: int, where: str) -> dict:
+    out = {}
+    for name, images in (frames or {}).items():
+        images = list(images)
+        if len(images) != t or not all(isinstance(b, bytes) and b for b in images):
+            raise DataError(f"{where}: camera {name!r} needs one encoded image (bytes) per step: "
+                            f"{len(images)} for {t} steps")
+        out[str(name)] = images
+    return out
+
+
 @dataclass
 class Steps:
     """All episodes end to end, one row a step (N rows).
@@ -129,6 +165,8 @@ class Steps:
     truncated: np.ndarray
     success: np.ndarray
     seeds: list = field(default_factory=list)
+    initial_states: list = field(default_factory=list)   # per episode: {key: array} or None
+    frames: dict = field(default_factory=dict)           # camera -> N encoded images, row-aligned
 
     COLUMNS = ("episode_index", "frame_index", "timestamp", "observation", "action",
                "reward", "terminated", "truncated", "success")
@@ -143,6 +181,15 @@ class Steps:
             if ep.observation.shape[1] != obs_dim or ep.action.shape[1] != act_dim:
                 raise DataError(f"{where}: episode {i} has dims obs {ep.observation.shape[1]}, "
                                 f"action {ep.action.shape[1]}; episode 0 has {obs_dim}, {act_dim}")
+        cameras = sorted(episodes[0].frames)
+        for i, ep in enumerate(episodes):
+            if sorted(ep.frames) != cameras:
+                raise DataError(f"{where}: episode {i} has camera frames {sorted(ep.frames)}; "
+                                f"episode 0 has {cameras}")
+        keys = [None if ep.initial_state is None else list(ep.initial_state) for ep in episodes]
+        if any(k != keys[0] for k in keys):
+            raise DataError(f"{where}: episodes record different initial-state keys "
+                            f"({keys[0]} in episode 0, {next(k for k in keys if k != keys[0])} elsewhere)")
         lengths = np.array([len(ep) for ep in episodes])
         frame = np.concatenate([np.arange(n, dtype=np.int32) for n in lengths])
         cat = lambda name: np.concatenate([getattr(ep, name) for ep in episodes])  # noqa: E731
@@ -150,7 +197,9 @@ class Steps:
                    frame_index=frame, timestamp=frame / float(fps),
                    observation=cat("observation"), action=cat("action"), reward=cat("reward"),
                    terminated=cat("terminated"), truncated=cat("truncated"),
-                   success=cat("success"), seeds=[ep.seed for ep in episodes])
+                   success=cat("success"), seeds=[ep.seed for ep in episodes],
+                   initial_states=[ep.initial_state for ep in episodes] if keys[0] is not None else [],
+                   frames={c: [b for ep in episodes for b in ep.frames[c]] for c in cameras})
 
     def __len__(self) -> int:
         return len(self.frame_index)

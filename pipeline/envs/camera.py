@@ -1,0 +1,109 @@
+"""Offscreen camera frames of a MuJoCo env, as JPEG bytes (what datasets and recordings store).
+
+    cam = Camera(env, "vil_camera", height=128, width=128)   # a model camera, or "free"
+    rgb = cam.frame()                                         # (H, W, 3) uint8
+    data = cam.jpeg()                                         # the same frame, JPEG-encoded
+
+`free` is MuJoCo's default free camera (the one a viewer opens with); any other name must be
+one of the model's cameras (`camera_names(model)`; Adroit: fixed, vil_camera; pen adds view_1
+... view_5). Rendering needs an OpenGL context: set MUJOCO_GL=egl (or osmesa) on a machine
+without a display. Software EGL renders a 128 x 128 Adroit frame in roughly 10-20 ms and a
+240 x 320 one in about 80 ms here, so frames cost more than the simulation they show.
+"""
+from __future__ import annotations
+
+import io
+import re
+
+import numpy as np
+
+from pipeline.errors import UserError
+
+FREE = "free"
+JPEG_QUALITY = 90
+DEFAULT_SIZE = (128, 128)          # (height, width)
+
+
+class CameraError(UserError):
+    """A camera that cannot be made: an unknown name, a bad size, no OpenGL context."""
+
+
+def camera_names(model) -> list[str]:
+    """The model's named cameras, in id order."""
+    import mujoco  # noqa: PLC0415
+
+    return [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(model.ncam)]
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """'HxW' (e.g. 128x128, 240x320) -> (height, width), each 16..2048."""
+    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", str(text))
+    if not m:
+        raise CameraError(f"--camera-size {text!r}: expected HEIGHTxWIDTH, e.g. 128x128")
+    h, w = int(m.group(1)), int(m.group(2))
+    if not (16 <= h <= 2048 and 16 <= w <= 2048):
+        raise CameraError(f"--camera-size {text!r}: height and width must be 16..2048")
+    return h, w
+
+
+def check_camera_name(name: str) -> str:
+    if not re.fullmatch(r"[A-Za-z0-9_.-]{1,64}", str(name)):
+        raise CameraError(f"--camera {name!r}: a camera name is 1-64 letters, digits, '_', '.' or '-'")
+    return name
+
+
+def encode_jpeg(rgb: np.ndarray, quality: int = JPEG_QUALITY) -> bytes:
+    """(H, W, 3) uint8 -> baseline JPEG bytes (Pillow)."""
+    from PIL import Image  # noqa: PLC0415
+
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(rgb, dtype=np.uint8), mode="RGB").save(buf, format="JPEG", quality=quality)
+    return buf.getvalue()
+
+
+def decode_image(data: bytes) -> np.ndarray:
+    """Encoded image bytes (JPEG, PNG) -> (H, W, 3) uint8."""
+    from PIL import Image  # noqa: PLC0415
+
+    with Image.open(io.BytesIO(data)) as im:
+        return np.asarray(im.convert("RGB"))
+
+
+class Camera:
+    """Renders `env`'s MuJoCo scene from camera `name` ("free" or a model camera)."""
+
+    def __init__(self, env, name: str = FREE, height: int = DEFAULT_SIZE[0], width: int = DEFAULT_SIZE[1],
+                 quality: int = JPEG_QUALITY):
+        import mujoco  # noqa: PLC0415
+
+        base = env.unwrapped
+        self.model, self.data, self.name, self.quality = base.model, base.data, name, int(quality)
+        self.height, self.width = int(height), int(width)
+        if name == FREE:
+            self.camera_id = -1
+        else:
+            names = camera_names(self.model)
+            if name not in names:
+                raise CameraError(f"--camera {name!r}: this model's cameras are "
+                                  f"{', '.join([FREE] + [n for n in names if n])}")
+            self.camera_id = names.index(name)
+        # the offscreen buffer must hold the frame: raise the model's limit where it is smaller
+        vis = self.model.vis.global_
+        vis.offwidth, vis.offheight = max(vis.offwidth, self.width), max(vis.offheight, self.height)
+        try:
+            self.renderer = mujoco.Renderer(self.model, self.height, self.width)
+        except Exception as exc:  # no GL context: MuJoCo raises several types
+            raise CameraError(f"--camera {name}: cannot render offscreen ({type(exc).__name__}: {exc}); "
+                              "set MUJOCO_GL=egl (or osmesa) on a machine without a display") from exc
+
+    def frame(self) -> np.ndarray:
+        self.renderer.update_scene(self.data, camera=self.camera_id)
+        return self.renderer.render()
+
+    def jpeg(self) -> bytes:
+        return encode_jpeg(self.frame(), self.quality)
+
+    def close(self) -> None:
+        renderer, self.renderer = getattr(self, "renderer", None), None
+        if renderer is not None:
+            renderer.close()
