@@ -14,6 +14,7 @@ import os
 import pickle
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -27,6 +28,7 @@ from pipeline.envs.camera import CameraError, decode_image, encode_jpeg, parse_s
 from tests.cli import invoke
 
 DOOR_POLICY = "adroit/dapg_policies/door-v0.pickle"
+RERUN = Path(sys.executable).parent / "rerun"          # the CLI of the rerun-sdk in this environment
 
 
 def test_sizes_and_names_are_checked():
@@ -91,7 +93,7 @@ def _camera_messages(path):
 
 
 def _rerun_images(mcap, rrd) -> int:
-    res = subprocess.run(["rerun", "mcap", "convert", str(mcap), "-o", str(rrd)], capture_output=True, text=True,
+    res = subprocess.run([str(RERUN), "mcap", "convert", str(mcap), "-o", str(rrd)], capture_output=True, text=True,
                          timeout=120, env={**os.environ, "RERUN_ANALYTICS": "false"})
     assert res.returncode == 0, res.stderr
     from rerun.chunk import RrdReader
