@@ -272,7 +272,10 @@ def run(cfg: DemoConfig, log: Log | None = None, start: Start | None = None) -> 
     rerun_run = first[next((key for key in first if key[0].method == "bridger"), next(iter(first)))]
     rcfg = evaluate_stage.EvalConfig(target=str(rerun_run), steps=(rerun_k,), episodes=b.rerun_episodes,
                                      seeds=(b.seeds[0],), envs=b.rerun_episodes, rerun=True,
-                                     rerun_episodes=b.rerun_episodes, out=f"{prefix}-rerun", device=cfg.device,
+                                     # named after the run it records: another --models choice in the
+                                     # same runs folder records another run, not a clash at the end
+                                     rerun_episodes=b.rerun_episodes, out=f"{Path(rerun_run).name}-rerun",
+                                     device=cfg.device,
                                      overwrite=cfg.overwrite)
     rerun_folder = jobs.evaluate_all({"evaluate --rerun": rcfg}, 1, skipped, walls, log, start)[0]
     # 5. report
