@@ -16,7 +16,7 @@ the observation records. They are not equal, and should not be: the env reads
 substep, so the recorded positions lag the recorded joint angles by one substep (on the 25
 door demos: at most 8.4 mm; 0.3-0.8 mm in the median step of the three demos checked).
 On an observation whose kinematics are fresh (mj_forward first) the rebuild is exact to
-1e-15 m (tests/test_camera.py).
+1e-16 m (measured; tests/test_camera.py asserts under 1e-9 m and every qpos to 1e-12).
 
 Only adroit-door is rebuilt this way: it is the one task whose human demos are here. The
 other three observations drop the last six qpos (the object's joints) and give the object's
