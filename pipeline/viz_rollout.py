@@ -41,7 +41,6 @@ from pipeline.rollout import EpisodeResult, RolloutHook  # noqa: E402
 ENV_TIMELINE = "env_step"
 DIFFUSION_TIMELINE = "diffusion_step"
 REFINEMENT_TIMELINE = "refinement_step"
-JPEG_QUALITY = 90
 _POINT_COLOURS = {"palm": (230, 120, 30), "gripper": (230, 120, 30), "handle": (40, 160, 60),
                   "object": (40, 160, 60), "target": (200, 40, 40)}
 
@@ -146,9 +145,8 @@ class RerunRolloutHook(RolloutHook):
         if key not in self.cameras:
             from pipeline.envs.camera import Camera, CameraError  # noqa: PLC0415
 
-            spec = self.camera
             try:
-                self.cameras[key] = Camera(env, spec.name, spec.height, spec.width, JPEG_QUALITY)
+                self.cameras[key] = Camera.of(env, self.camera)
             except CameraError:
                 raise                     # an unknown camera name: the user's to fix
             except Exception as exc:  # no GL context here: log why, once, and go on without frames

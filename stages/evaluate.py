@@ -279,11 +279,9 @@ def camera_spec(cfg: EvalConfig):
     every = cfg.camera_every or (1 if cfg.camera is not None else 0)
     if not every:
         return None
-    from pipeline.data.collect import CameraSpec  # noqa: PLC0415
-    from pipeline.envs.camera import check_camera_name, parse_size  # noqa: PLC0415
+    from pipeline.envs.camera import CameraSpec  # noqa: PLC0415
 
-    height, width = parse_size(cfg.camera_size)
-    return CameraSpec(check_camera_name(cfg.camera or "free"), height, width), every
+    return CameraSpec.parse(cfg.camera or "free", cfg.camera_size), every
 
 
 # --- running -------------------------------------------------------------------------------

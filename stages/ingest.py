@@ -20,7 +20,7 @@ import numpy as np
 
 from pipeline.data import readers
 from pipeline.envs.names import dimension_names
-from pipeline.data.collect import CameraSpec, collect
+from pipeline.data.collect import collect
 from pipeline.data.lerobot import read_lerobot
 from pipeline.data.dataset import build_meta, write_dataset
 from pipeline.data.steps import DataError, Steps
@@ -165,13 +165,13 @@ def _rollout(task_name: str, cfg: IngestConfig, progress) -> tuple[readers.Sourc
     return readers.SourceData(episodes, task.env_id, info={"format": "rollout"}), prov
 
 
-def _camera(cfg: IngestConfig) -> CameraSpec | None:
+def _camera(cfg: IngestConfig):
+    """The CameraSpec of --camera / --camera-size (None without --camera)."""
     if cfg.camera is None:
         return None
-    from pipeline.envs.camera import check_camera_name, parse_size  # noqa: PLC0415
+    from pipeline.envs.camera import CameraSpec  # noqa: PLC0415
 
-    height, width = parse_size(cfg.camera_size)
-    return CameraSpec(check_camera_name(cfg.camera), height, width)
+    return CameraSpec.parse(cfg.camera, cfg.camera_size)
 
 
 def _cameras(cfg: IngestConfig, kind: str, where: str, task: Task | None, data: readers.SourceData,
@@ -181,7 +181,7 @@ def _cameras(cfg: IngestConfig, kind: str, where: str, task: Task | None, data: 
     if spec is None:
         return data.info.get("cameras") or {}
     if kind == "rollout":
-        return {**(data.info.get("cameras") or {}), spec.name: spec.info("live, before each step's action")}
+        return {spec.name: spec.info("live, before each step's action")}
     if kind != "dapg":
         raise StageError(f"--camera: frames are made for rollout: sources (rendered live) and dapg: demos "
                          f"(rebuilt from their initial states); {kind}: has none to render from")

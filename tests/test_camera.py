@@ -46,6 +46,22 @@ def test_jpeg_round_trip_keeps_the_picture():
     assert np.abs(back.astype(int) - rgb).mean() < 3
 
 
+def test_image_stats_from_histograms_equal_the_direct_computation():
+    """LeRobot image statistics come from per-channel pixel histograms (one decode a frame);
+    they equal numpy's over the decoded pixels, quantiles included."""
+    from pipeline.data.lerobot import QUANTILES, image_stats, pixel_histogram
+
+    rng = np.random.default_rng(1)
+    frames = [encode_jpeg(rng.integers(0, 256, (20, 24, 3), dtype=np.uint8)) for _ in range(5)]
+    x = np.stack([decode_image(b) for b in frames]).reshape(-1, 3).astype(np.float64) / 255.0
+    got = image_stats(pixel_histogram(frames), len(frames))
+    want = {"min": x.min(0), "max": x.max(0), "mean": x.mean(0), "std": x.std(0)}
+    want.update({f"q{int(round(q * 100)):02d}": v for q, v in zip(QUANTILES, np.quantile(x, QUANTILES, axis=0))})
+    for stat, value in want.items():
+        np.testing.assert_allclose(np.asarray(got[stat]).reshape(3), value, rtol=0, atol=1e-12, err_msg=stat)
+    assert np.asarray(got["mean"]).shape == (3, 1, 1) and got["count"] == [5]
+
+
 def test_unknown_camera_lists_the_models_cameras():
     from pipeline.envs.camera import Camera
     from pipeline.envs.registry import get_task
@@ -236,6 +252,25 @@ def test_dapg_demos_rerendered_and_exported(workdirs, tmp_path, short_demos):
                          text=True, timeout=120, env={**os.environ, "RERUN_ANALYTICS": "false"})
     assert res.returncode == 0, res.stderr
     assert int(res.stdout.strip().splitlines()[-1]) == 60
+
+
+def test_non_finite_initial_state_is_refused_on_export(workdirs, short_demos, tmp_path):
+    import pyarrow as pa
+
+    path, _ = short_demos
+    assert invoke("ingest", f"dapg:{path}", "--name", "door").exit_code == 0
+    file = workdirs[0] / "door" / "initial_states.parquet"
+    table = pq.read_table(file)
+    col = table.column("qpos").combine_chunks()
+    values = col.values.to_numpy().copy()
+    values[3] = np.nan
+    table = table.set_column(table.column_names.index("qpos"), "qpos",
+                             pa.FixedSizeListArray.from_arrays(pa.array(values), col.type.list_size))
+    pq.write_table(table, file)
+    res = invoke("export", "lerobot", "door", "--out", tmp_path / "out")
+    text = " ".join(res.output.split())
+    assert res.exit_code == 2 and "initial_states.parquet" in text and "NaN" in text
+    assert not (tmp_path / "out").exists()
 
 
 def test_camera_on_a_source_without_a_scene_is_refused(workdirs, tmp_path):

@@ -5,29 +5,17 @@ action space. Episode k is reset with seed + k, so a dataset is reproducible fro
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
 from pipeline.data.steps import Episode
 from pipeline.envs.registry import Task
 
+if TYPE_CHECKING:
+    from pipeline.envs.camera import CameraSpec
+
 Policy = Callable[[np.ndarray], np.ndarray]  # obs (B, obs_dim) -> mean action (B, action_dim)
-
-
-@dataclass(frozen=True)
-class CameraSpec:
-    """Record camera `name` (a model camera or "free") at height x width, JPEG `quality`."""
-
-    name: str
-    height: int = 128
-    width: int = 128
-    quality: int = 90
-
-    def info(self, how: str) -> dict:
-        return {"height": self.height, "width": self.width, "format": "jpeg", "quality": self.quality,
-                "rendered": how}
 
 
 def rollout_episode(env, task: Task, policy: Policy, sigma: np.ndarray, rng: np.random.Generator,
@@ -86,7 +74,7 @@ def collect(task: Task, policy: Policy, episodes: int, sigma: float | np.ndarray
         if camera is not None:
             from pipeline.envs.camera import Camera  # noqa: PLC0415
 
-            cam = Camera(env, camera.name, camera.height, camera.width, camera.quality)
+            cam = Camera.of(env, camera)
         for k in range(episodes):
             out.append(rollout_episode(env, task, policy, sigma, rng, seed + k, cam))
             if progress:

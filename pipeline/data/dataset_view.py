@@ -86,8 +86,9 @@ def write_dataset_view(folder: str | Path, path: str | Path, episodes: int | Non
         clock = np.arange(end) / fps
         for cam in cameras:
             frames = read_frames(folder, cam, steps)[:end]
+            media = f"image/{(meta['cameras'][cam] or {}).get('format', 'jpeg')}"   # jpeg, or png from LeRobot
             rec.send_columns(f"/cameras/{cam}", indexes=[rr.TimeColumn(TIME_TIMELINE, duration=clock)],
-                             columns=rr.EncodedImage.columns(blob=frames, media_type=["image/jpeg"] * len(frames)))
+                             columns=rr.EncodedImage.columns(blob=frames, media_type=[media] * len(frames)))
         views = [rrb.TimeSeriesView(name="observation", contents="/episodes/**/observation"),
                  rrb.TimeSeriesView(name="action", contents="/episodes/**/action"),
                  rrb.Vertical(rrb.TimeSeriesView(name="reward & success",

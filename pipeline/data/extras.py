@@ -75,6 +75,8 @@ def read_initial_states(folder: str | Path) -> list[dict] | None:
         if not pa.types.is_fixed_size_list(col.type) or col.null_count:
             raise DataError(f"{path}: column {key} is {col.type}, expected fixed_size_list<double> without nulls")
         x = col.values.to_numpy(zero_copy_only=False).astype(np.float64).reshape(len(col), -1)
+        if not np.isfinite(x).all():
+            raise DataError(f"{path}: column {key} holds NaN or infinite values")
         for e in range(len(col)):
             out[e][key] = x[e]
     return out

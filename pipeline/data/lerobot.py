@@ -160,25 +160,47 @@ def feature_stats(x: np.ndarray) -> dict[str, list]:
     return out
 
 
-def image_stats(frames: list[bytes]) -> dict[str, list]:
-    """Per-channel statistics of encoded RGB frames as LeRobot keeps them for image features:
-    pixel values scaled to [0, 1], each statistic of shape (3, 1, 1); over every pixel of
-    every frame (LeRobot samples frames), exact quantiles; count is the number of frames."""
+def pixel_histogram(frames: list[bytes]) -> np.ndarray:
+    """(3, 256) counts of each channel's 8-bit values over every pixel of the encoded RGB
+    `frames`: all that the image statistics need, summed over episodes, one decode a frame."""
     from pipeline.envs.camera import decode_image  # noqa: PLC0415
 
-    if not frames:
+    hist = np.zeros((3, 256), np.int64)
+    for data in frames:
+        pixels = decode_image(data).reshape(-1, 3)
+        for c in range(3):
+            hist[c] += np.bincount(pixels[:, c], minlength=256)
+    return hist
+
+
+def _histogram_quantile(counts: np.ndarray, q: float) -> float:
+    """np.quantile(values, q) (linear interpolation) of the integer values counted in `counts`."""
+    cum = np.cumsum(counts)
+    pos = (cum[-1] - 1) * q
+    lo, hi = int(np.floor(pos)), int(np.ceil(pos))
+    v_lo, v_hi = int(np.searchsorted(cum, lo, side="right")), int(np.searchsorted(cum, hi, side="right"))
+    return v_lo + (pos - lo) * (v_hi - v_lo)
+
+
+def image_stats(hist: np.ndarray, frames: int) -> dict[str, list]:
+    """Per-channel statistics of image frames as LeRobot keeps them for image features, from
+    their pixel histogram: values scaled to [0, 1], each statistic of shape (3, 1, 1), over
+    every pixel of every frame (LeRobot samples frames) and exact, quantiles included, since
+    the values are integers 0..255; count is the number of frames."""
+    if not frames or not hist.sum():
         raise DataError("image statistics of no frames")
-    x = np.stack([decode_image(b) for b in frames]).reshape(-1, 3).astype(np.float64) / 255.0
-    shape = lambda v: [[[float(c)]] for c in v]  # noqa: E731
-    out = {"min": shape(x.min(0)), "max": shape(x.max(0)), "mean": shape(x.mean(0)),
-           "std": shape(x.std(0)), "count": [len(frames)]}
-    for q, value in zip(QUANTILES, np.quantile(x, QUANTILES, axis=0)):
-        out[f"q{int(round(q * 100)):02d}"] = shape(value)
+    v = np.arange(256, dtype=np.float64)
+    n = hist.sum(1).astype(np.float64)
+    mean = (hist * v).sum(1) / n
+    std = np.sqrt((hist * (v[None] - mean[:, None]) ** 2).sum(1) / n)
+    present = hist > 0
+    shape = lambda x: [[[float(c) / 255.0]] for c in x]  # noqa: E731
+    out = {"min": shape([np.flatnonzero(p)[0] for p in present]),
+           "max": shape([np.flatnonzero(p)[-1] for p in present]),
+           "mean": shape(mean), "std": shape(std), "count": [int(frames)]}
+    for q in QUANTILES:
+        out[f"q{int(round(q * 100)):02d}"] = shape([_histogram_quantile(h, q) for h in hist])
     return out
-
-
-def _stats(x, ft: dict) -> dict[str, list]:
-    return image_stats(list(x)) if ft["dtype"] == "image" else feature_stats(x)
 
 
 def _update_chunk_file(chunk: int, file: int, chunks_size: int) -> tuple[int, int]:
@@ -300,18 +322,23 @@ def write_lerobot(folder: str | Path, steps: Steps, spec: LeRobotExport) -> dict
     for (chunk, file), tables in by_file.items():
         _write_parquet(folder / DATA_PATH.format(chunk_index=chunk, file_index=file), tables)
 
+    # image features: each frame decoded once, into one pixel histogram an episode
+    hists = {key: [pixel_histogram(x[start:end]) for start, end in bounds.tolist()]
+             for key, x in cols.items() if features[key]["dtype"] == "image"}
     rows = []
     for e, ((start, end), (chunk, file)) in enumerate(zip(bounds.tolist(), files)):
         row = {"episode_index": e, "tasks": [spec.task], "length": end - start,
                "data/chunk_index": chunk, "data/file_index": file,
                "dataset_from_index": start, "dataset_to_index": end}
         for key, x in cols.items():
-            for stat, value in _stats(x[start:end], features[key]).items():
+            stats = image_stats(hists[key][e], end - start) if key in hists else feature_stats(x[start:end])
+            for stat, value in stats.items():
                 row[f"stats/{key}/{stat}"] = value
         rows.append(row)
     _write_episodes(folder, rows, spec)
     _write_parquet(folder / TASKS_PATH, [_tasks_table([spec.task])])
-    stats = {key: _stats(x, features[key]) for key, x in cols.items()}
+    stats = {key: image_stats(sum(hists[key]), len(steps)) if key in hists else feature_stats(x)
+             for key, x in cols.items()}
     info = {
         "codebase_version": CODEBASE_VERSION, "robot_type": spec.robot_type,
         "total_episodes": steps.num_episodes, "total_frames": len(steps), "total_tasks": 1,

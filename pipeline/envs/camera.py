@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import io
 import re
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -50,6 +51,27 @@ def check_camera_name(name: str) -> str:
     if not re.fullmatch(r"[A-Za-z0-9_.-]{1,64}", str(name)):
         raise CameraError(f"--camera {name!r}: a camera name is 1-64 letters, digits, '_', '.' or '-'")
     return name
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """Record camera `name` (a model camera or "free") at height x width, JPEG `quality`."""
+
+    name: str
+    height: int = DEFAULT_SIZE[0]
+    width: int = DEFAULT_SIZE[1]
+    quality: int = JPEG_QUALITY
+
+    @classmethod
+    def parse(cls, name: str, size: str) -> "CameraSpec":
+        """From the CLI's `--camera NAME --camera-size HxW`; CameraError when either is bad."""
+        height, width = parse_size(size)
+        return cls(check_camera_name(name), height, width)
+
+    def info(self, how: str) -> dict:
+        """meta.json's record of these frames; `how` says how they were made."""
+        return {"height": self.height, "width": self.width, "format": "jpeg", "quality": self.quality,
+                "rendered": how}
 
 
 def encode_jpeg(rgb: np.ndarray, quality: int = JPEG_QUALITY) -> bytes:
@@ -95,6 +117,10 @@ class Camera:
         except Exception as exc:  # no GL context: MuJoCo raises several types
             raise CameraError(f"--camera {name}: cannot render offscreen ({type(exc).__name__}: {exc}); "
                               "set MUJOCO_GL=egl (or osmesa) on a machine without a display") from exc
+
+    @classmethod
+    def of(cls, env, spec: CameraSpec) -> "Camera":
+        return cls(env, spec.name, spec.height, spec.width, spec.quality)
 
     def frame(self) -> np.ndarray:
         self.renderer.update_scene(self.data, camera=self.camera_id)

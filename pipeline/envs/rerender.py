@@ -29,8 +29,8 @@ from typing import Callable
 
 import numpy as np
 
-from pipeline.data.collect import CameraSpec
 from pipeline.data.steps import DataError, Episode
+from pipeline.envs.camera import Camera, CameraSpec
 from pipeline.envs.registry import Task
 
 REBUILDABLE = ("adroit-door",)
@@ -66,8 +66,6 @@ def _palm_line(base, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def rerender(task: Task, episodes: list[Episode], camera: CameraSpec, where: str,
              progress: Callable[[int], None] | None = None) -> tuple[list[Episode], dict]:
     """`episodes` with `camera`'s frames added, and a report {max_site_lag_m, frames}."""
-    from pipeline.envs.camera import Camera  # noqa: PLC0415
-
     if task.name not in REBUILDABLE:
         raise DataError(f"{where}: --camera on recorded demonstrations is implemented for "
                         f"{', '.join(REBUILDABLE)} (got task {task.name}); record frames live with "
@@ -78,7 +76,7 @@ def rerender(task: Task, episodes: list[Episode], camera: CameraSpec, where: str
                         "the door's placement is needed to render them")
     env = task.make(0)
     base = env.unwrapped
-    cam = Camera(env, camera.name, camera.height, camera.width, camera.quality)
+    cam = Camera.of(env, camera)
     worst, out = 0.0, []
     try:
         for ep in episodes:
