@@ -49,18 +49,55 @@ def default_workers(threads_per_job: int = 1) -> int:
     return max(1, (os.cpu_count() or 1) // max(1, threads_per_job))
 
 
-def _init(threads: int) -> None:
+_REPORTS = None      # in a worker: the queue its jobs' progress reports go to (set by _init)
+
+
+def _init(threads: int, parent: int | None = None, reports=None) -> None:
+    """A worker's setup: torch's threads, its progress queue, and dying with its parent
+    (`parent`, the pid that started it), so that a kill -9 of `bridger` leaves no worker
+    training, writing runs or holding locks."""
+    global _REPORTS
+    if parent is not None:
+        die_with_parent(parent)
+    _REPORTS = reports
     import torch  # noqa: PLC0415
 
     torch.set_num_threads(threads)
 
 
-def _call(fn: Callable, args: tuple, label: str, reports) -> object:
+def die_with_parent(parent: int) -> None:
+    """End this process when `parent` ends: on Linux the kernel sends SIGKILL
+    (prctl PR_SET_PDEATHSIG); everywhere a daemon thread also checks every half second that
+    the parent is still this process's parent. If the parent died before this ran, exit now."""
+    import sys  # noqa: PLC0415
+    import threading  # noqa: PLC0415
+
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes  # noqa: PLC0415
+            import signal  # noqa: PLC0415
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)      # 1: PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent:                       # the parent is gone already
+        os._exit(1)
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+    threading.Thread(target=watch, name="die-with-parent", daemon=True).start()
+
+
+def _call(fn: Callable, args: tuple, label: str) -> object:
     last = [0.0]
+    reports = _REPORTS
 
     def report(done: int, total: int | None) -> None:   # a few reports a second cross the queue, not one a step
         now = time.monotonic()
-        if now - last[0] >= 0.25 or (total is not None and done >= total):
+        if reports is not None and (now - last[0] >= 0.25 or (total is not None and done >= total)):
             last[0] = now
             reports.put((label, done, total))
     return fn(*args, progress=report)
@@ -79,19 +116,21 @@ def run_jobs(jobs: list[Job], workers: int, progress: Progress | None = None, th
         return {job.label: job.fn(*job.args, progress=lambda d, t, _l=job.label: report(_l, d, t)) for job in jobs}
     ctx = multiprocessing.get_context("spawn")
     results: dict = {}
-    with ctx.Manager() as manager:
-        reports = manager.Queue()
+    reports = ctx.Queue()     # handed to the workers as they start (no Manager process to outlive us)
+    try:
         with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=ctx, initializer=_init,
-                                 initargs=(threads,)) as pool:
-            futures = {pool.submit(_call, job.fn, job.args, job.label, reports): job.label for job in jobs}
+                                 initargs=(threads, os.getpid(), reports)) as pool:
+            futures = {pool.submit(_call, job.fn, job.args, job.label): job.label for job in jobs}
             pending, error = set(futures), None
             while pending:
                 done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
                 _drain(reports, report)
                 for future in done:
+                    if future.cancelled():             # cancelled after another job failed: not an error of its own
+                        continue
                     exc = future.exception()
                     if exc is not None:
-                        error = error or exc
+                        error = error or exc           # the first failing job's own error
                         for other in pending:          # nothing new starts after a failure
                             other.cancel()
                     else:
@@ -99,6 +138,9 @@ def run_jobs(jobs: list[Job], workers: int, progress: Progress | None = None, th
             _drain(reports, report)
             if error is not None:
                 raise error
+    finally:
+        reports.close()
+        reports.join_thread()
     return results
 
 
