@@ -73,12 +73,14 @@ def raw_env_rate(steps: int = 2000) -> float:
     return rate
 
 
-def rollout_rate(policy: Policy, steps: int, n_envs: int, episodes: int) -> dict:
-    """Env steps per second of `episodes` evaluation episodes, `n_envs` at a time."""
+def rollout_rate(policy: Policy, steps: int, n_envs: int, episodes: int, per_row: bool = True) -> dict:
+    """Env steps per second of `episodes` evaluation episodes, `n_envs` at a time; `per_row`:
+    each env's chunk sampled as a batch of one (the evaluation's way: batch-invariant), else
+    one network call for the batch."""
     task, norm = get_task(TASK), _normalizer()
     source = GaussianSource(SourceContext(TASK, OBS, ACT, WINDOW.obs_horizon, WINDOW.pred_horizon, norm))
     envs = [task.make(i) for i in range(n_envs)]
-    chunk_fn = policy_chunk_fn(policy, source, steps)
+    chunk_fn = policy_chunk_fn(policy, source, steps, per_row=per_row)
     keys = [episode_key(0, e) for e in range(episodes)]
     t0 = time.perf_counter()
     res = rollout(task, envs, chunk_fn, norm, WINDOW, keys)
@@ -156,10 +158,11 @@ def run(out: Path) -> dict:
         raw_before = raw_env_rate()
         bridger = _policy("bridger")
         rates = {f"N{n}": rollout_rate(bridger, 5, n, e) for n, e in ((1, 2), (10, 10), (50, 50))}
+        one_call = {f"N{n}": rollout_rate(bridger, 5, n, e, per_row=False) for n, e in ((10, 10), (50, 50))}
         small = {f"N{n}": rollout_rate(_policy("bridger", "small_unet"), 5, n, e) for n, e in ((1, 2), (50, 50))}
         raw_after = raw_env_rate()
         raw = max(raw_before, raw_after)  # the machine is shared: compare against the faster reading
-        for r in (*rates.values(), *small.values()):
+        for r in (*rates.values(), *one_call.values(), *small.values()):
             r["fraction_of_raw_env"] = r["env_steps_per_s"] / raw
         kind, kwargs = NETS["demo"]()
         figures = {
@@ -169,6 +172,8 @@ def run(out: Path) -> dict:
                                                              WINDOW.action_horizon],
             "raw_env_steps_per_s": raw, "raw_env_steps_per_s_before_after": [raw_before, raw_after],
             "rollout_K5": rates,
+            "rollout_K5_one_network_call_per_batch": one_call,
+            "per_row_cost_N50": one_call["N50"]["env_steps_per_s"] / rates["N50"]["env_steps_per_s"],
             "batched_speedup_N50_vs_N1": rates["N50"]["env_steps_per_s"] / rates["N1"]["env_steps_per_s"],
             "target_batched_K5_at_least_half_raw": rates["N50"]["fraction_of_raw_env"] >= 0.5,
             "chunk_ms_batch10": chunk_times(10),

@@ -31,7 +31,7 @@ def evaluate(
                                                      "the sampler it was trained with"),
     episodes: int = typer.Option(10, help="episodes per seed"),
     seeds: str = typer.Option("0,1,2", help="evaluation seeds; episode e of seed s resets with s*10000+e"),
-    envs: int = typer.Option(10, "--envs", help="environments stepped together (one network forward serves all)"),
+    envs: int = typer.Option(10, "--envs", help="environments stepped together (each one's chunk sampled on its own: the episodes do not depend on this)"),
     env_workers: int = typer.Option(1, "--env-workers", help="processes stepping environments, each its block of "
                                                              "the episodes (results as with 1)"),
     rerun: bool = typer.Option(False, "--rerun", help="write rollouts.rrd (diffusion intermediates, actions, scene)"),

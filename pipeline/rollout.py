@@ -6,7 +6,7 @@ N environments run side by side; every `action_horizon` env steps one call
 
     chunk_fn(obs_norm (N, To, O), keys (N,), callback) -> actions_norm (N, H, A)
 
-serves every still-running env with a single network forward (per diffusion step). The
+serves every still-running env (each row sampled on its own: `policy_chunk_fn`). The
 chunk is aligned as in Diffusion Policy (Chi et al. 2023): its first To - 1 actions belong
 to the past observations, so actions [To - 1 : To - 1 + action_horizon] are executed,
 un-normalised and clipped to the action space. An env that terminates or truncates is
@@ -14,9 +14,9 @@ masked out and keeps its result.
 
 Each episode is named by an integer key, which is also the seed its env is reset with
 (`episode_key(seed, i) = seed * 10000 + i`); a chunk function seeds its per-episode random
-generators from the keys, so an episode's result does not depend on which other episodes
-share its batch (exactly so for deterministic samplers; the SDE's noise is drawn for the
-whole batch at once).
+generators from the keys and samples each row as a batch of one, so an episode's result does
+not depend on which other episodes share its batch: the same bits, for every sampler, on one
+machine.
 
 A `RolloutHook` sees the episodes it `wants`: resets, every chunk with all its diffusion
 intermediates (the sampler's callback, k = 0..K; k = 0 is the source sample), every executed
@@ -337,12 +337,18 @@ def source_chunk_fn(source, device="cpu") -> ChunkFn:
     return chunk
 
 
-def policy_chunk_fn(policy, source, steps: int, device="cpu") -> ChunkFn:
+def policy_chunk_fn(policy, source, steps: int, device="cpu", per_row: bool = True) -> ChunkFn:
     """A trained Policy refining `source` samples in `steps` steps.
 
     cond = the flattened normalised obs window (N, To * O). a0 comes from `source` per row
     with its episode's generator (for DDIM `source` is the N(0, I) GaussianSource), and so
-    does each row's SDE noise: an episode's actions do not depend on the batch it ran in.
+    does each row's SDE noise. Each row is sampled on its own, as a batch of one: a float32
+    network's output depends on the batch shape in the last bits (the kernels a batch of 3
+    and a batch of 1 take differ; measured 5e-7 for the MLP, 1e-6 for the U-Net), and 200
+    steps of contact dynamics amplify that into different episodes. So an episode's actions
+    are the same bits whichever batch, wave or worker process it runs in (on one machine:
+    another CPU's kernels give other bits). `per_row=False` samples the whole batch in one
+    call (faster with many envs, but batch-dependent): `bench/rollout.py` measures the cost.
     """
     gens = _KeyGenerators(device)
 
@@ -351,6 +357,19 @@ def policy_chunk_fn(policy, source, steps: int, device="cpu") -> ChunkFn:
         o = torch.as_tensor(obs, device=device)                       # (N, To, O)
         a0 = _source_sample(source, o, keys, gens)                    # (N, H, A)
         cond = o.reshape(o.shape[0], -1)                              # (N, To * O)
-        a1 = policy.sample(cond, a0, steps, generator=[gens(int(k)) for k in keys], callback=callback)
-        return a1.cpu().numpy()
+        if not per_row:
+            a1 = policy.sample(cond, a0, steps, generator=[gens(int(k)) for k in keys], callback=callback)
+            return a1.cpu().numpy()
+        steps_of_rows: list[list[tuple[int, float, torch.Tensor]]] = []
+        rows = []
+        for i, k in enumerate(keys):
+            inter: list[tuple[int, float, torch.Tensor]] = []
+            record = None if callback is None else (lambda j, t, a, inter=inter: inter.append((j, t, a.clone())))
+            rows.append(policy.sample(cond[i:i + 1], a0[i:i + 1], steps, generator=[gens(int(k))],
+                                      callback=record))
+            steps_of_rows.append(inter)
+        if callback is not None:                                      # k = 0..K, every row at once
+            for j, (k_, t, _) in enumerate(steps_of_rows[0]):
+                callback(k_, t, torch.cat([inter[j][2] for inter in steps_of_rows]))
+        return torch.cat(rows).cpu().numpy()
     return chunk

@@ -17,7 +17,7 @@ from pipeline.data.normalize import MinMax, Normalizer
 from pipeline.envs.registry import get_task
 from pipeline.nets import build_net
 from pipeline.data.windows import WindowSpec
-from pipeline.rollout import RolloutHook, episode_key, roughness, rollout
+from pipeline.rollout import RolloutHook, episode_key, roughness, rollout, source_chunk_fn
 from stages import evaluate as evaluate_stage
 from tests.cli import invoke
 from pipeline.evaluation import COLUMNS
@@ -105,26 +105,50 @@ def test_chunks_are_aligned_like_diffusion_policy():
 
 @pytest.mark.slow
 def test_dapg_expert_as_bare_source_matches_direct_rollout(shared_data, workdirs):
+    """The bare DAPG source's evaluated actions are the policy's mean on the same observation
+    (to float32 resolution: the action space's dtype), and replaying those actions in a fresh env gives
+    the episode's return, success and length exactly. The replay steps the evaluation's own
+    actions, so nothing chaotic is compared with a tolerance."""
     path = shared_data / "adroit/dapg_policies/door-v0.pickle"
-    out = evaluate_stage.run(EvalConfig(target=f"dapg:{path}", task="adroit-door", episodes=3, seeds=(0,),
-                                        envs=3, obs_horizon=1, pred_horizon=1, action_horizon=1))
+    cfg = EvalConfig(target=f"dapg:{path}", task="adroit-door", episodes=3, seeds=(0,),
+                     envs=3, obs_horizon=1, pred_horizon=1, action_horizon=1)
+    out = evaluate_stage.run(cfg)
     df = pl.read_parquet(out / "episodes.parquet")
     assert out == workdirs[1] / "eval-dapg-door-v0" and df["steps"].to_list() == [0, 0, 0]
 
+    class Actions(RolloutHook):
+        def __init__(self):
+            self.actions: dict[int, list] = {}
+
+        def wants(self, key):
+            return True
+
+        def on_step(self, key, env_step, action, reward, success, positions, env=None):
+            self.actions.setdefault(key, []).append(np.array(action))
+
+    target, hook = evaluate_stage.resolve(cfg, torch.device("cpu")), Actions()
+    task = get_task("adroit-door")
+    envs = [task.make(0) for _ in range(3)]
+    keys = [episode_key(0, e) for e in range(3)]
+    again = rollout(task, envs, source_chunk_fn(target.source), target.normalizer, target.window,
+                    keys, hook=hook)
+    for env in envs:
+        env.close()
+
     from pipeline.sources.dapg import DapgPolicy
-    policy, task = DapgPolicy.from_pickle(path), get_task("adroit-door")
-    env = task.make(0)
+    policy, env = DapgPolicy.from_pickle(path), task.make(0)
     for e, row in enumerate(df.iter_rows(named=True)):
-        obs, _ = env.reset(seed=episode_key(0, e))
-        success, ret, steps = False, 0.0, 0
-        while True:
-            action = np.clip(policy.mean(obs), -1, 1).astype(np.float32)
+        assert (again[e].success, again[e].ret, again[e].length) == (row["success"], row["return"], row["length"])
+        obs, _ = env.reset(seed=keys[e])
+        success, ret = False, 0.0
+        for action in hook.actions[keys[e]]:
+            # float32, the env's action dtype: the mean's float64 value to float32 resolution
+            np.testing.assert_allclose(action, np.clip(policy.mean(obs), -1, 1), rtol=0, atol=1e-6)
             obs, reward, terminated, truncated, info = env.step(action)
-            success, ret, steps = success or bool(info["success"]), ret + reward, steps + 1
-            if terminated or truncated:
-                break
-        assert (row["success"], row["length"]) == (success, steps) == (True, 200)
-        assert row["return"] == pytest.approx(ret, rel=1e-3)
+            success, ret = success or bool(info["success"]), ret + reward
+        assert terminated or truncated
+        assert (row["success"], row["length"], row["return"]) == (success, len(hook.actions[keys[e]]), ret) \
+            == (True, 200, ret)
     env.close()
 
 
@@ -269,8 +293,8 @@ def test_camera_by_name_and_size(workdirs):
 @pytest.mark.slow
 def test_env_workers_give_the_episodes_of_one_process(workdirs):
     """--env-workers 2: the episodes cut into two blocks stepped in two processes give the
-    same episodes (success, sub-tasks, length; returns to float32 batch noise) in the same
-    order, and the Rerun recording of the first episodes still comes from the first block."""
+    same episodes, bit for bit, in the same order, and the Rerun recording of the first
+    episodes still comes from the first block."""
     tiny_run(workdirs[1] / "tiny", sampler="jump")
     frames = []
     for workers in (1, 2):
@@ -280,9 +304,8 @@ def test_env_workers_give_the_episodes_of_one_process(workdirs):
         frames.append(pl.read_parquet(workdirs[1] / f"ew{workers}" / "episodes.parquet"))
         assert (workdirs[1] / f"ew{workers}" / "rollouts.rrd").stat().st_size > 0
     one, two = frames
-    cols = ["steps", "seed", "episode", "success", "subtasks", "length"]
-    assert one.select(cols).equals(two.select(cols)) and one.height == 2 * 2 * 5
-    np.testing.assert_allclose(one["return"], two["return"], rtol=0.03)
+    assert one.height == 2 * 2 * 5
+    assert one.drop("time_per_chunk_ms").equals(two.drop("time_per_chunk_ms"))   # returns too: equal bits
 
 
 @pytest.mark.slow
@@ -300,12 +323,10 @@ def test_batched_evaluation_equals_unbatched(workdirs):
     assert (again / "episodes.parquet").stat().st_mtime_ns == written  # up to date: skipped
     with pytest.raises(evaluate_stage.StageError, match="already exists"):
         evaluate_stage.run(EvalConfig(target="tiny", steps=(3,), episodes=3, seeds=(4,), envs=3, out="eval-3"))
-    assert batched.select("success", "subtasks", "length").equals(single.select("success", "subtasks", "length"))
-    # A network's float32 output depends on the batch size in the last bits (measured: 5e-7
-    # for the MLP, 1e-6 for the U-Net between batch 3 and batch 1), and 200 steps of contact
-    # dynamics amplify that to ~1% in the return. Mixing up envs would change far more.
-    np.testing.assert_allclose(batched["return"], single["return"], rtol=0.03)
-    np.testing.assert_allclose(batched["roughness"], single["roughness"], rtol=0.03)
+    # Every row is sampled as a batch of one (pipeline/rollout.py: policy_chunk_fn), so the
+    # episodes are equal by construction, returns and roughness to the last bit: no tolerance
+    # on a chaotic rollout, which would hold on some CPUs only.
+    assert batched.equals(single)
     assert batched["return"].n_unique() == 3  # three different initial states
 
 
