@@ -50,11 +50,53 @@ def package_versions() -> dict[str, str]:
 
 
 def write_json(path: str | Path, obj: Any) -> None:
-    """Write JSON atomically (temp file + rename)."""
+    """Write JSON atomically (temp file + rename). A manifest (a dict with a "stage", written as
+    manifest.json, the last file of its folder) gets "outputs": every file then in its folder
+    with its size and sha256 (`output_files`), which `manifest_is_current` checks."""
     path = Path(path)
+    if path.name == MANIFEST and isinstance(obj, dict) and "stage" in obj and "outputs" not in obj:
+        obj = {**obj, "outputs": output_files(path.parent)}
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
     tmp.write_text(json.dumps(obj, indent=2, sort_keys=False, default=_json_default) + "\n")
     os.replace(tmp, path)
+
+
+MANIFEST = "manifest.json"
+
+
+def output_files(folder: str | Path) -> dict[str, dict]:
+    """{path relative to `folder`: {"size", "sha256"}} for every regular file under `folder`
+    but its manifest (symbolic links are not followed)."""
+    folder = Path(folder)
+    out = {}
+    for root, dirs, files in os.walk(folder):
+        dirs.sort()
+        for name in sorted(files):
+            path = Path(root) / name
+            rel = path.relative_to(folder).as_posix()
+            if rel == MANIFEST or path.is_symlink() or not path.is_file():
+                continue
+            out[rel] = {"size": path.stat().st_size, "sha256": sha256_file(path)}
+    return out
+
+
+def outputs_intact(out: str | Path, manifest: dict) -> bool:
+    """Whether every output file `manifest` records is in `out` with its recorded size and
+    hash (files added since do not matter). A manifest that records none vouches for nothing."""
+    recorded = manifest.get("outputs")
+    if not isinstance(recorded, dict):
+        return False
+    out = Path(out)
+    for rel, want in recorded.items():
+        path = out / rel
+        if not isinstance(want, dict) or path.is_symlink() or not path.is_file():
+            return False
+        try:
+            if path.stat().st_size != want.get("size") or sha256_file(path) != want.get("sha256"):
+                return False
+        except OSError:
+            return False
+    return True
 
 
 def _json_default(o: Any) -> Any:
@@ -119,17 +161,20 @@ def make_manifest(stage: str, config: dict, inputs: dict[str, str | Path] | None
 
 def manifest_is_current(out: Path, stage: str, config: dict,
                         inputs: dict[str, str | Path] | None = None) -> bool:
-    """True when `out/manifest.json` was written by the same stage, config and input hashes."""
+    """True when `out/manifest.json` was written by the same stage, config and input hashes, and
+    the outputs it records are still there as written (`outputs_intact`)."""
     path = Path(out) / "manifest.json"
     if not path.is_file():
         return False
     try:
         old = json.loads(path.read_text())
-    except json.JSONDecodeError:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return False
+    if not isinstance(old, dict) or not isinstance(old.get("inputs", {}), dict):
         return False
     want = {k: sha256_file(p) for k, p in (inputs or {}).items()}
-    have = {k: v.get("sha256") for k, v in old.get("inputs", {}).items()}
+    have = {k: v.get("sha256") if isinstance(v, dict) else None for k, v in old.get("inputs", {}).items()}
     return (old.get("stage") == stage and old.get("config") == json.loads(json.dumps(config, default=_json_default))
-            and have == want)
+            and have == want and outputs_intact(out, old))
 
 

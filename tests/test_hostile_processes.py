@@ -71,13 +71,18 @@ def test_a_run_whose_weights_were_deleted_is_not_current(workdirs):
     assert not train_stage.is_current(cfg)
 
 
-def test_an_evaluation_whose_episodes_were_deleted_is_redone(workdirs):
-    from stages import evaluate as evaluate_stage
+def test_an_evaluation_whose_episodes_were_deleted_is_not_skipped(workdirs):
+    """Not "current, skipped": without --overwrite the damaged folder is refused (exit 2,
+    named, left as it is); with it the evaluation is redone."""
+    from tests.cli import invoke
     from tests.test_evaluate import tiny_run
 
     tiny_run(workdirs[1] / "tiny")
-    cfg = evaluate_stage.EvalConfig(target="tiny", steps=(1,), episodes=1, seeds=(0,), envs=1, out="e")
-    out = evaluate_stage.run(cfg)
+    args = ("evaluate", "tiny", "--steps", "1", "--episodes", 1, "--seeds", "0", "--envs", 1, "--out", "e")
+    assert invoke(*args).exit_code == 0
+    out = workdirs[1] / "e"
     (out / "episodes.parquet").unlink()
-    again = evaluate_stage.run(cfg)
-    assert (again / "episodes.parquet").is_file()
+    res = invoke(*args)
+    assert res.exit_code == 2 and str(out) in res.output and not (out / "episodes.parquet").exists(), res.output
+    res = invoke(*args, "--overwrite")
+    assert res.exit_code == 0 and (out / "episodes.parquet").is_file(), res.output
