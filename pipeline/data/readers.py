@@ -10,6 +10,7 @@ DataError naming the file and the problem when the input is damaged or inconsist
 from __future__ import annotations
 
 import json
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +29,26 @@ class SourceData:
     episodes: list[Episode]
     env_id: str | None = None
     info: dict = field(default_factory=dict)
+
+
+SEED_MAX = 2 ** 63 - 1     # episodes.mcap stores a reset seed as int64; env seeds are >= 0
+
+
+def check_seed(value, where: str) -> int | None:
+    """A reset seed read from a file as an int: None stays None; an integer (or a float of
+    integer value) in 0 .. 2**63 - 1 is the seed; anything else (a string, a bool, 0.5,
+    1e30, -1) is a DataError naming `where`, never truncated or wrapped."""
+    if value is None:
+        return None
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise DataError(f"{where}: {value!r} is not an integer reset seed")
+    if isinstance(value, (float, np.floating)):
+        if not (math.isfinite(value) and float(value).is_integer()):
+            raise DataError(f"{where}: {value!r} is not an integer reset seed")
+    seed = int(value)
+    if not 0 <= seed <= SEED_MAX:
+        raise DataError(f"{where}: {value!r} is outside 0 .. 2**63 - 1, the range of a reset seed")
+    return seed
 
 
 # The license note a dataset records for each kind of source (meta.json provenance.license)
@@ -141,7 +162,7 @@ def _read_minari_h5py(folder: Path, obs_key: str) -> list[Episode]:
             infos = g["infos"] if "infos" in g else None
             ep = _minari_episode(obs, g["actions"][()], g["rewards"][()], g["terminations"][()],
                                  g["truncations"][()], _success_from_infos(infos), where)
-            ep.seed = int(g.attrs["seed"]) if "seed" in g.attrs else None
+            ep.seed = _minari_seed(g, where)
             episodes.append(ep)
     return episodes
 
@@ -162,11 +183,26 @@ def _read_minari_package(folder: Path, obs_key: str) -> list[Episode]:
     return episodes
 
 
+def _minari_seed(group, where: str) -> int | None:
+    """An episode group's `seed` attribute (None when absent or NaN: no seed recorded);
+    DataError for one that is not an integer reset seed (check_seed)."""
+    if "seed" not in group.attrs:
+        return None
+    value = group.attrs["seed"]
+    if isinstance(value, bytes):
+        value = value.decode(errors="replace")
+    if isinstance(value, (float, np.floating)) and math.isnan(value):
+        return None
+    if isinstance(value, np.ndarray) and value.shape == ():
+        value = value.item()
+    return check_seed(value, f"{where}: seed")
+
+
 def _minari_seeds(path: Path) -> dict[str, int]:
     """{episode group: reset seed} for the episodes whose group records one."""
     with h5py.File(path, "r") as f:
-        return {name: int(f[name].attrs["seed"]) for name in _episode_order(f.keys())
-                if "seed" in f[name].attrs and np.isfinite(f[name].attrs["seed"])}
+        seeds = {name: _minari_seed(f[name], f"{path}: {name}") for name in _episode_order(f.keys())}
+    return {k: v for k, v in seeds.items() if v is not None}
 
 
 def _minari_has_labels(path: Path) -> bool:
@@ -251,17 +287,26 @@ def read_d4rl(path: str | Path) -> SourceData:
             for key in ("infos/goal_achieved", "infos/success"):
                 if key in f:
                     success = f[key][()]
-            env_id = f.attrs.get("env_id") or f.attrs.get("env_name")
+            names = {k: f.attrs[k] for k in ("env_id", "env_name") if k in f.attrs}
     except DataError:
         raise
     except Exception as exc:
         raise DataError(f"{path}: not a readable HDF5 file ({type(exc).__name__}: {exc})") from exc
+    for key, value in list(cols.items()) + [("infos/success", success)]:
+        if value is not None and np.ndim(value) == 0:
+            raise DataError(f"{path}: '{key}' is a scalar, not one row a step")
     n = len(cols["observations"])
     for key, value in list(cols.items()) + [("infos/success", success)]:
         if value is not None and len(value) != n:
             raise DataError(f"{path}: '{key}' has {len(value)} rows, observations have {n}")
-    terminals = np.asarray(cols["terminals"], bool)
-    timeouts = np.zeros(n, bool) if cols["timeouts"] is None else np.asarray(cols["timeouts"], bool)
+    for key in ("rewards", "terminals", "timeouts", "infos/success"):
+        value = success if key == "infos/success" else cols[key]
+        if value is not None and np.ndim(value) != 1:
+            raise DataError(f"{path}: '{key}' has shape {np.shape(value)}; D4RL stores one value a step, shape (N,)")
+    terminals = _d4rl_flags(cols["terminals"], "terminals", path)
+    timeouts = np.zeros(n, bool) if cols["timeouts"] is None else _d4rl_flags(cols["timeouts"], "timeouts", path)
+    if success is not None:
+        success = _d4rl_flags(success, "infos/success", path)
     episodes = []
     for i, s in enumerate(split_at_ends(terminals | timeouts)):
         truncated = timeouts[s].copy()
@@ -271,6 +316,37 @@ def read_d4rl(path: str | Path) -> SourceData:
                                       cols["rewards"][s], terminals[s], truncated,
                                       None if success is None else success[s],
                                       where=f"{path}: episode {i}"))
-    if isinstance(env_id, bytes):
-        env_id = env_id.decode()
-    return SourceData(episodes, env_id, info={"format": "d4rl-hdf5", "success_labels": success is not None})
+    env_id = next((v for v in (_d4rl_env_id(value, path, k) for k, value in names.items()) if v), None)
+    return SourceData(episodes, env_id,
+                      info={"format": "d4rl-hdf5", "success_labels": success is not None})
+
+
+def _d4rl_flags(value, key: str, path: Path) -> np.ndarray:
+    """A (N,) column of episode flags as bool: stored as bool, or numbers that are all 0 or 1.
+    Anything else (byte strings, NaN, 2) is a DataError, not read as `bool(x)`."""
+    x = np.asarray(value)
+    if x.dtype == bool:
+        return x
+    if not (np.issubdtype(x.dtype, np.integer) or np.issubdtype(x.dtype, np.floating)):
+        raise DataError(f"{path}: '{key}' holds {x.dtype} values; a flag is bool or a number 0/1")
+    bad = ~((x == 0) | (x == 1))
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise DataError(f"{path}: '{key}' holds {x[k]!r} at step {k}; a flag is bool or a number 0/1")
+    return x.astype(bool)
+
+
+def _d4rl_env_id(value, path: Path, key: str) -> str | None:
+    """The file's env_id / env_name attribute as a string (None when empty)."""
+    if value is None:
+        return None
+    if isinstance(value, np.ndarray) and value.shape == ():
+        value = value.item()
+    if isinstance(value, bytes):
+        try:
+            value = value.decode()
+        except UnicodeDecodeError:
+            raise DataError(f"{path}: attribute {key} is not UTF-8 text") from None
+    if not isinstance(value, str):
+        raise DataError(f"{path}: attribute {key} is {value!r} ({type(value).__name__}), not an env id string")
+    return value or None
