@@ -116,8 +116,10 @@ def _read_source(kind: str, where: str, cfg: IngestConfig, progress) -> tuple[re
             prov["robot_type"] = data.info["robot_type"]
         if data.info.get("skipped_features"):   # images and videos: not part of our layout
             prov["skipped_features"] = data.info["skipped_features"]
-        if data.info.get("origin"):             # a bridger export: the original's provenance
+        if data.info.get("origin"):             # a bridger export, unchanged: the original's provenance
             prov["exported_from"] = data.info["origin"]
+        elif data.info.get("unverified_origin"):  # one whose data changed since: not claimed, and why
+            prov["unverified_export_claim"] = data.info["unverified_origin"]
         return data, prov
     if kind == "minari":
         data = readers.read_minari(where, obs_key=cfg.obs_key)

@@ -35,6 +35,23 @@ def image_array(images: list[bytes]) -> pa.StructArray:
                                        pa.nulls(len(images), type=pa.string())], fields=list(IMAGE_TYPE))
 
 
+def check_images(images: list[bytes], where: str, size: tuple[int, int] | None = None,
+                 decode: bool = False) -> None:
+    """DataError "`where` frame K: ..." for the first of `images` that is not a JPEG or PNG
+    of at most MAX_IMAGE_SIDE a side (pipeline.envs.camera.image_size; `decode`: every pixel
+    decoded too), or not of `size` (height, width) where given."""
+    from pipeline.envs.camera import image_size  # noqa: PLC0415
+
+    for k, data in enumerate(images):
+        try:
+            have = image_size(data, decode=decode)
+        except ValueError as exc:
+            raise DataError(f"{where} frame {k}: {exc}") from None
+        if size is not None and have != tuple(size):
+            raise DataError(f"{where} frame {k}: a {have[0]}x{have[1]} image; the feature says "
+                            f"{size[0]}x{size[1]}")
+
+
 def image_bytes(col, where: Path, name: str) -> list[bytes]:
     """The bytes of an `Image` struct column; DataError when it is not one or holds nulls."""
     col = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
@@ -72,7 +89,8 @@ def read_initial_states(folder: str | Path) -> list[dict] | None:
     out = [{} for _ in range(table.num_rows)]
     for key in table.column_names[1:]:
         col = table.column(key).combine_chunks()
-        if not pa.types.is_fixed_size_list(col.type) or col.null_count:
+        if not pa.types.is_fixed_size_list(col.type) or col.null_count or not (
+                pa.types.is_floating(col.type.value_type) or pa.types.is_integer(col.type.value_type)):
             raise DataError(f"{path}: column {key} is {col.type}, expected fixed_size_list<double> without nulls")
         x = col.values.to_numpy(zero_copy_only=False).astype(np.float64).reshape(len(col), -1)
         if not np.isfinite(x).all():
@@ -85,6 +103,12 @@ def read_initial_states(folder: str | Path) -> list[dict] | None:
 # --- camera frames ---------------------------------------------------------------------
 
 def frames_path(folder: str | Path, camera: str) -> Path:
+    """frames/CAMERA.parquet; DataError for a camera name that is not a plain file name
+    (pipeline.envs.camera.is_camera_name), so no name reaches outside the folder."""
+    from pipeline.envs.camera import CAMERA_NAME_RULE, is_camera_name  # noqa: PLC0415
+
+    if not is_camera_name(camera):
+        raise DataError(f"{Path(folder)}: camera {camera!r}: {CAMERA_NAME_RULE}")
     return Path(folder) / FRAMES_DIR / f"{camera}.parquet"
 
 
@@ -118,4 +142,6 @@ def read_frames(folder: str | Path, camera: str, steps: Steps | None = None) -> 
             or not np.array_equal(table.column("frame_index").to_numpy(), steps.frame_index)):
         raise DataError(f"{path}: its {table.num_rows} frames do not line up with the "
                         f"{len(steps)} steps of steps.parquet")
-    return image_bytes(table.column("image"), path, "image")
+    images = image_bytes(table.column("image"), path, "image")
+    check_images(images, f"{path}:")          # headers only: each frame is decoded where it is used
+    return images

@@ -21,7 +21,9 @@ DIR/
                                            dataset_to_index, stats/<feature>/<stat>,
                                            meta/episodes/chunk_index, meta/episodes/file_index
   meta/bridger.json                        ours: what LeRobot has no field for (env id, task name,
-                                           reset seeds, provenance) and the export manifest
+                                           reset seeds, provenance), the export manifest and
+                                           content_sha256, the sha256 of every other file but
+                                           stats.json (what `exported_from` is checked against)
   data/chunk-000/file-000.parquet          one row a frame, whole episodes per file, a new file
                                            when data_files_size_in_mb would be passed, a new
                                            chunk folder every chunks_size files
@@ -41,16 +43,18 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import re
+import string
 from dataclasses import dataclass, field
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from pipeline.data.extras import image_array, image_bytes
-from pipeline.data.readers import SourceData
+from pipeline.data.extras import check_images, image_array, image_bytes
+from pipeline.data.readers import SourceData, check_seed
 from pipeline.data.steps import DataError, Episode, Steps, read_json
 
 CODEBASE_VERSION = "v3.0"
@@ -160,14 +164,18 @@ def feature_stats(x: np.ndarray) -> dict[str, list]:
     return out
 
 
-def pixel_histogram(frames: list[bytes]) -> np.ndarray:
+def pixel_histogram(frames: list[bytes], where: str = "frames") -> np.ndarray:
     """(3, 256) counts of each channel's 8-bit values over every pixel of the encoded RGB
-    `frames`: all that the image statistics need, summed over episodes, one decode a frame."""
+    `frames`: all that the image statistics need, summed over episodes, one decode a frame.
+    DataError "`where` frame K: ..." for bytes that do not decode."""
     from pipeline.envs.camera import decode_image  # noqa: PLC0415
 
     hist = np.zeros((3, 256), np.int64)
-    for data in frames:
-        pixels = decode_image(data).reshape(-1, 3)
+    for k, data in enumerate(frames):
+        try:
+            pixels = decode_image(data).reshape(-1, 3)
+        except ValueError as exc:
+            raise DataError(f"{where} frame {k}: {exc}") from None
         for c in range(3):
             hist[c] += np.bincount(pixels[:, c], minlength=256)
     return hist
@@ -323,7 +331,8 @@ def write_lerobot(folder: str | Path, steps: Steps, spec: LeRobotExport) -> dict
         _write_parquet(folder / DATA_PATH.format(chunk_index=chunk, file_index=file), tables)
 
     # image features: each frame decoded once, into one pixel histogram an episode
-    hists = {key: [pixel_histogram(x[start:end]) for start, end in bounds.tolist()]
+    hists = {key: [pixel_histogram(x[start:end], f"{key}: episode {e}")
+                   for e, (start, end) in enumerate(bounds.tolist())]
              for key, x in cols.items() if features[key]["dtype"] == "image"}
     rows = []
     for e, ((start, end), (chunk, file)) in enumerate(zip(bounds.tolist(), files)):
@@ -348,8 +357,11 @@ def write_lerobot(folder: str | Path, steps: Steps, spec: LeRobotExport) -> dict
         "video_path": None, "features": features,
     }
     _write_json(folder / STATS_PATH, stats)
-    _write_json(folder / SIDECAR_PATH, {"format": SIDECAR_FORMAT, "version": 1, **spec.sidecar})
     _write_json(folder / INFO_PATH, info)
+    content = {p.relative_to(folder).as_posix(): _sha256(p) for p in sorted(folder.rglob("*"))
+               if p.is_file() and p.relative_to(folder).as_posix() not in (STATS_PATH, SIDECAR_PATH)}
+    _write_json(folder / SIDECAR_PATH, {"format": SIDECAR_FORMAT, "version": 1, **spec.sidecar,
+                                        "content_sha256": content})
     return info
 
 
@@ -390,8 +402,13 @@ def _episodes_schema(row: dict) -> pa.Schema:
 
 
 def _write_json(path: Path, obj) -> None:
+    """Strict JSON (no NaN or Infinity, which JSON has no spelling for)."""
+    try:
+        text = json.dumps(obj, indent=4, ensure_ascii=False, allow_nan=False)
+    except ValueError as exc:
+        raise DataError(f"{path}: would hold a NaN or infinite number, which JSON cannot ({exc})") from None
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(obj, indent=4, ensure_ascii=False) + "\n")
+    path.write_text(text + "\n")
 
 
 # --- reading ----------------------------------------------------------------------------
@@ -484,7 +501,53 @@ def _check_info(info, path: Path) -> tuple[dict, float]:
         raise DataError(f"{path}: fps {fps!r} is not a positive number")
     if not isinstance(info.get("data_path"), str):
         raise DataError(f"{path}: no data_path template")
+    _check_template(info["data_path"], "data_path", path, {"chunk_index", "file_index"})
+    if info.get("video_path") is not None:      # not read (videos are skipped), but never trusted
+        _check_template(info["video_path"], "video_path", path, {"video_key", "chunk_index", "file_index"})
+    for key, ft in features.items():
+        if key.startswith(IMAGES) and isinstance(ft, dict) and ft.get("dtype") in ("image", "video"):
+            from pipeline.envs.camera import CAMERA_NAME_RULE, is_camera_name  # noqa: PLC0415
+
+            if not is_camera_name(key[len(IMAGES):]):
+                raise DataError(f"{path}: feature {key!r}: the camera name after {IMAGES!r} must be "
+                                f"a plain name ({CAMERA_NAME_RULE})")
     return features, float(fps)
+
+
+_FORMAT_SPEC = re.compile(r"0?[0-9]{0,2}d?")
+
+
+def _check_template(template, key: str, path: Path, fields: set[str]) -> None:
+    """A path template of info.json: a relative path inside the folder whose only fields are
+    `fields`, plainly formatted ({name} or {name:03d}), so no value formats it outside the
+    folder, into an attribute lookup, or into a gigabyte of padding."""
+    if not isinstance(template, str):
+        raise DataError(f"{path}: {key} is {template!r}, not a path template")
+    try:
+        parsed = list(string.Formatter().parse(template))
+    except ValueError as exc:
+        raise DataError(f"{path}: {key} {template!r} is not a template ({exc})") from None
+    for _text, name, spec, conversion in parsed:
+        if name is None:
+            continue
+        if name not in fields or conversion is not None or not _FORMAT_SPEC.fullmatch(spec or ""):
+            raise DataError(f"{path}: {key} {template!r}: field {{{name}{'!' + conversion if conversion else ''}"
+                            f"{':' + spec if spec else ''}}} is not one of "
+                            f"{', '.join('{' + f + '}' for f in sorted(fields))} (optionally :03d)")
+    rel = PurePosixPath(template)
+    if rel.is_absolute() or ".." in rel.parts or "\\" in template or not template.strip():
+        raise DataError(f"{path}: {key} {template!r} leads outside the folder; a path in a LeRobot "
+                        "dataset is relative to it, without '..'")
+
+
+def _inside(folder: Path, path: Path, what: str) -> Path:
+    """`path`, after checking that it resolves (links followed) to a place inside `folder`:
+    nothing a folder names is read from elsewhere."""
+    root, real = folder.resolve(), path.resolve()
+    if real != root and root not in real.parents:
+        raise DataError(f"{path}: resolves to {real}, outside the folder {root} ({what} must be "
+                        "inside the dataset folder; is it a link?)")
+    return path
 
 
 def _read_episodes_meta(folder: Path) -> tuple[list[dict], list[Path]]:
@@ -494,6 +557,7 @@ def _read_episodes_meta(folder: Path) -> tuple[list[dict], list[Path]]:
                         "not a LeRobot v3.0 dataset")
     rows = []
     for path in files:
+        _inside(folder, path, "episode metadata")
         need = ["episode_index", "length", "data/chunk_index", "data/file_index"]
         t = _read_parquet(path, None)
         missing = [c for c in need if c not in t.column_names]
@@ -525,14 +589,89 @@ def _episode_runs(ep: np.ndarray) -> dict[int, list[tuple[int, int]]]:
     return out
 
 
-def _sidecar(folder: Path) -> dict:
+def _sidecar(folder: Path, episodes: int) -> dict:
+    """meta/bridger.json, every field read checked for its type ({} without the file)."""
     path = folder / SIDECAR_PATH
     if not path.is_file():
         return {}
+    _inside(folder, path, SIDECAR_PATH)
     side = read_json(path, "")
     if not isinstance(side, dict) or side.get("format") != SIDECAR_FORMAT:
         raise DataError(f"{path}: not a bridger export record (format {SIDECAR_FORMAT!r})")
+
+    def bad(key: str, want: str):
+        return DataError(f"{path}: {key} is {side[key]!r} ({type(side[key]).__name__}); expected {want}")
+
+    for key in ("name", "env_id", "task"):
+        if side.get(key) is not None and not isinstance(side[key], str):
+            raise bad(key, "a string or null")
+    if side.get("success_labels") is not None and not isinstance(side["success_labels"], bool):
+        raise bad("success_labels", "true, false or null")
+    for key in ("provenance", "content_sha256"):
+        if side.get(key) is not None and not isinstance(side[key], dict):
+            raise bad(key, "an object or null")
+    if not all(isinstance(k, str) and isinstance(v, str) for k, v in (side.get("content_sha256") or {}).items()):
+        raise DataError(f"{path}: content_sha256 is not an object of file: sha256 strings")
+    cameras = side.get("cameras")
+    if cameras is not None and (not isinstance(cameras, dict)
+                                or not all(isinstance(v, dict) for v in cameras.values())):
+        raise bad("cameras", "an object of camera name: {height, width, ...}")
+    for key in ("seeds", "initial_states"):
+        value = side.get(key)
+        if value is None:
+            continue
+        if not isinstance(value, list):
+            raise bad(key, "a list, one entry an episode, or null")
+        if len(value) != episodes:
+            raise DataError(f"{path}: {len(value)} {key.replace('_', ' ')} for {episodes} episodes")
+    side["seeds"] = None if side.get("seeds") is None else \
+        [check_seed(x, f"{path}: seeds[{e}]") for e, x in enumerate(side["seeds"])]
+    for e, state in enumerate(side.get("initial_states") or []):
+        if state is not None and not isinstance(state, dict):
+            raise DataError(f"{path}: initial_states[{e}] is {type(state).__name__}, not an object of arrays")
     return side
+
+
+def _flags(table: pa.Table, name: str, where: Path) -> np.ndarray | None:
+    """A flag column (next.done, next.success, ...) as bool: stored as bool, or as numbers that
+    are all 0 or 1. NaN is not a boolean: refused with the rest, never read as True."""
+    x = _scalars(table, name, where)
+    if x is None or x.dtype == bool:
+        return x
+    bad = ~((x == 0) | (x == 1))
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise DataError(f"{where}: column {name} holds {x[k]!r} (row {k} of the episode); "
+                        "a flag is true/false, or a number 0 or 1")
+    return x.astype(bool)
+
+
+def _verify_export(side: dict, hashes: dict[str, str], path: Path) -> tuple[dict | None, dict | None]:
+    """(verified provenance, unverified claim) of a bridger export record.
+
+    meta/bridger.json carries the provenance of the dataset it was exported from. That claim
+    is kept (as `exported_from`, with the original's license) only when the folder's content
+    is what the export wrote: `content_sha256`, the sha256 of every file the export wrote
+    but the record itself and stats.json (which is not read), recorded at export, is
+    recomputed here over the files read. Where it differs (a value changed, a file added or
+    removed) or the record has none (an export of an earlier bridger), the folder is still
+    read - editing a LeRobot dataset is legitimate - but the claim is not made: it is kept
+    aside as `unverified_export_claim` with the reason. This detects changed data, not a
+    forged record (anyone can rewrite the hashes); it is an integrity check, not a signature."""
+    origin = side.get("provenance")
+    if not origin:
+        return None, None
+    recorded = side.get("content_sha256")
+    if not recorded:
+        reason = f"{path} records no content_sha256 (an export of an earlier bridger), so the data cannot be checked"
+    else:
+        changed = sorted(k for k in set(recorded) | set(hashes) if recorded.get(k) != hashes.get(k))
+        if not changed:
+            return origin, None
+        reason = (f"the folder is not the export {path} describes: " +
+                  ", ".join(f"{k} {'changed' if k in recorded and k in hashes else 'added' if k in hashes else 'missing'}"
+                            for k in changed[:10]) + (" ..." if len(changed) > 10 else ""))
+    return None, {"claimed": origin, "reason": reason}
 
 
 def _sha256(path: Path) -> str:
@@ -550,31 +689,38 @@ def read_lerobot(folder: str | Path) -> SourceData:
     `observation.images.NAME` (encoded bytes in the data files) as camera NAME's frames;
     video features are not read (listed in `skipped_features`).
     `info` carries fps, names, whether success is labelled, the task texts, the files read
-    and their sha256, and our meta/bridger.json where the folder is one of our exports.
-    DataError names the file and the problem."""
+    and their sha256, and our meta/bridger.json where the folder is one of our exports
+    (its provenance as `origin` only when the content is what the export wrote, else as
+    `unverified_origin`: see _verify_export).
+    Nothing is read from outside `folder`: the path templates of info.json are relative,
+    without '..', with only their own fields, and every file read resolves (links followed)
+    inside the folder; a camera name (`observation.images.NAME`) is a plain file name
+    (pipeline.envs.camera.is_camera_name), since it names frames/NAME.parquet. Every frame
+    is decoded, at most MAX_IMAGE_SIDE a side and of the feature's shape; flag columns are
+    bool or 0/1 (NaN is refused, not read as True); bridger.json's fields are type-checked
+    (seeds: integers 0 .. 2**63 - 1). DataError names the file and the problem."""
     folder = Path(folder)
     if not folder.is_dir():
         raise DataError(f"{folder}: no such folder (lerobot: takes a LeRobot dataset folder)")
     info_path = folder / INFO_PATH
+    if info_path.exists():
+        _inside(folder, info_path, INFO_PATH)
     info = read_json(info_path, "a LeRobot dataset folder holds meta/info.json")
     features, fps = _check_info(info, info_path)
     obs_dim, act_dim = features[OBS]["shape"][0], features[ACTION]["shape"][0]
     meta_rows, meta_files = _read_episodes_meta(folder)
-    side = _sidecar(folder)
-    seeds = side.get("seeds") if isinstance(side.get("seeds"), list) else None
-    if seeds is not None and len(seeds) != len(meta_rows):
-        raise DataError(f"{folder / SIDECAR_PATH}: {len(seeds)} seeds for {len(meta_rows)} episodes")
+    side = _sidecar(folder, len(meta_rows))
+    seeds, states = side.get("seeds"), side.get("initial_states")
     for key, have in (("total_episodes", len(meta_rows)),
                       ("total_frames", sum(r["length"] for r in meta_rows))):
         if key in info and info[key] != have:
             raise DataError(f"{info_path}: {key} is {info[key]}, the episode metadata has {have}")
     images = sorted(k for k, ft in features.items() if isinstance(ft, dict) and ft.get("dtype") == "image"
-                    and isinstance(ft.get("shape"), list) and ft["shape"][-1:] == [3] and k.startswith(IMAGES))
+                    and k.startswith(IMAGES) and isinstance(ft.get("shape"), list) and len(ft["shape"]) == 3
+                    and ft["shape"][2] == 3 and all(isinstance(d, int) and not isinstance(d, bool) and d > 0
+                                                    for d in ft["shape"]))
     wanted = [c for c in (OBS, ACTION, REWARD, DONE, TERMINATED, TRUNCATED, SUCCESS, "timestamp",
                           "frame_index", "episode_index", "index") if c in features] + images
-    states = side.get("initial_states") if isinstance(side.get("initial_states"), list) else None
-    if states is not None and len(states) != len(meta_rows):
-        raise DataError(f"{folder / SIDECAR_PATH}: {len(states)} initial states for {len(meta_rows)} episodes")
     tables: dict[Path, pa.Table] = {}
     runs: dict[Path, dict[int, list[tuple[int, int]]]] = {}
     episodes = []
@@ -583,10 +729,12 @@ def read_lerobot(folder: str | Path) -> SourceData:
         try:
             path = folder / info["data_path"].format(chunk_index=r["data/chunk_index"],
                                                      file_index=r["data/file_index"])
-        except (KeyError, IndexError, ValueError) as exc:
+        except (KeyError, IndexError, ValueError, AttributeError) as exc:
             raise DataError(f"{info_path}: data_path {info['data_path']!r} is not a "
                             f"chunk_index/file_index template ({exc})") from None
         if path not in tables:
+            if path.exists():
+                _inside(folder, path, "a data file")
             t = _read_parquet(path, wanted)
             tables[path] = t = t.filter(pc.is_valid(t["episode_index"]))
             runs[path] = _episode_runs(t.column("episode_index").to_numpy())
@@ -614,34 +762,40 @@ def read_lerobot(folder: str | Path) -> SourceData:
             if not np.array_equal(index, r["dataset_from_index"] + np.arange(n)):
                 raise DataError(f"{where}: index does not run from dataset_from_index "
                                 f"{r['dataset_from_index']}")
-        done, term, trunc = (_scalars(t, k, path) for k in (DONE, TERMINATED, TRUNCATED))
+        done, term, trunc = (_flags(t, k, path) for k in (DONE, TERMINATED, TRUNCATED))
         if term is None and done is not None:
-            term = done.astype(bool) if trunc is None else done.astype(bool) & ~trunc.astype(bool)
+            term = done if trunc is None else done & ~trunc
+        frames = {}
+        for k in images:
+            frames[k[len(IMAGES):]] = image_bytes(t.column(k), path, k)
+            check_images(frames[k[len(IMAGES):]], f"{where}: {k}", size=tuple(features[k]["shape"][:2]),
+                         decode=True)
         episodes.append(Episode.build(
             _vectors(t.column(OBS), obs_dim, OBS, path), _vectors(t.column(ACTION), act_dim, ACTION, path),
-            _scalars(t, REWARD, path), term, trunc, _scalars(t, SUCCESS, path),
+            _scalars(t, REWARD, path), term, trunc, _flags(t, SUCCESS, path),
             seed=seeds[e] if seeds is not None else None, where=where,
-            initial_state=states[e] if states is not None else None,
-            frames={k[len(IMAGES):]: image_bytes(t.column(k), path, k) for k in images}))
+            initial_state=states[e] if states is not None else None, frames=frames))
     if not episodes:
         raise DataError(f"{folder / EPISODES_DIR}: holds no episodes")
     read = [info_path, *meta_files, *sorted(tables)]
     if (folder / TASKS_PATH).is_file():
-        read.append(folder / TASKS_PATH)
-    hashes = {str(p.relative_to(folder)): _sha256(p) for p in read}
+        read.append(_inside(folder, folder / TASKS_PATH, TASKS_PATH))
+    hashes = {p.relative_to(folder).as_posix(): _sha256(p) for p in read}
     digest = hashlib.sha256("".join(f"{k} {v}\n" for k, v in sorted(hashes.items())).encode())
     tasks = sorted({t for r in meta_rows for t in (r.get("tasks") or [])})
+    origin, claim = _verify_export(side, hashes, folder / SIDECAR_PATH)
+    cameras = side.get("cameras") or {}
     return SourceData(episodes, side.get("env_id"), info={
         "format": f"lerobot-{CODEBASE_VERSION}", "fps": fps,
         "obs_names": _names(features[OBS], obs_dim), "action_names": _names(features[ACTION], act_dim),
         "success_labels": side["success_labels"] if isinstance(side.get("success_labels"), bool)
         else SUCCESS in features, "task": side.get("task"), "tasks": tasks,
-        "robot_type": info.get("robot_type"), "origin": side.get("provenance"),
-        "cameras": {k[len(IMAGES):]: (side.get("cameras") or {}).get(k[len(IMAGES):]) or {
+        "robot_type": info.get("robot_type"), "origin": origin, "unverified_origin": claim,
+        "cameras": {k[len(IMAGES):]: cameras.get(k[len(IMAGES):]) or {
             "height": features[k]["shape"][0], "width": features[k]["shape"][1],
             "format": _image_format(episodes[0].frames[k[len(IMAGES):]][0]), "rendered": "read from LeRobot"}
             for k in images},
-        "license": (side.get("provenance") or {}).get("license"),
+        "license": (origin or {}).get("license"),
         "skipped_features": sorted(k for k, ft in features.items()
                                    if k not in wanted and k != "task_index"),
         "files": hashes, "sha256": digest.hexdigest(), "folder": str(folder.resolve())})

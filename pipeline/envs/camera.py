@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import io
 import re
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,9 +48,19 @@ def parse_size(text: str) -> tuple[int, int]:
     return h, w
 
 
+CAMERA_NAME_RULE = "a camera name is 1-64 letters, digits, '_', '.' or '-' (not '.' or '..')"
+
+
+def is_camera_name(name) -> bool:
+    """Whether `name` may name a camera: it becomes a file name (frames/NAME.parquet), so no
+    path separators, no '.' or '..', nothing outside [A-Za-z0-9_.-], 1-64 characters."""
+    return isinstance(name, str) and name not in (".", "..") and \
+        re.fullmatch(r"[A-Za-z0-9_.-]{1,64}", name) is not None
+
+
 def check_camera_name(name: str) -> str:
-    if not re.fullmatch(r"[A-Za-z0-9_.-]{1,64}", str(name)):
-        raise CameraError(f"--camera {name!r}: a camera name is 1-64 letters, digits, '_', '.' or '-'")
+    if not is_camera_name(name):
+        raise CameraError(f"--camera {name!r}: {CAMERA_NAME_RULE}")
     return name
 
 
@@ -83,12 +94,47 @@ def encode_jpeg(rgb: np.ndarray, quality: int = JPEG_QUALITY) -> bytes:
     return buf.getvalue()
 
 
-def decode_image(data: bytes) -> np.ndarray:
-    """Encoded image bytes (JPEG, PNG) -> (H, W, 3) uint8."""
+MAX_IMAGE_SIDE = 8192               # the largest height or width of an image read from a file
+IMAGE_FORMATS = ("JPEG", "PNG")
+
+
+def image_size(data: bytes, decode: bool = False) -> tuple[int, int]:
+    """(height, width) of encoded image bytes, read from the header; `decode` also decodes
+    every pixel (a truncated or corrupt body fails). ValueError saying why when the bytes are
+    not a JPEG or PNG image, or one over MAX_IMAGE_SIDE on a side (checked before any pixel
+    is decoded, so a decompression bomb costs nothing)."""
     from PIL import Image  # noqa: PLC0415
 
-    with Image.open(io.BytesIO(data)) as im:
-        return np.asarray(im.convert("RGB"))
+    try:
+        with warnings.catch_warnings():        # images over Pillow's warning size are refused below
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            im = Image.open(io.BytesIO(data))
+        with im:
+            width, height = im.size
+            if im.format not in IMAGE_FORMATS:
+                raise ValueError(f"a {im.format} image; frames are JPEG or PNG")
+            if not (0 < height <= MAX_IMAGE_SIDE and 0 < width <= MAX_IMAGE_SIDE):
+                raise ValueError(f"a {height}x{width} image; the most read is {MAX_IMAGE_SIDE} a side")
+            if decode:
+                im.convert("RGB").load()
+    except ValueError:
+        raise
+    except Exception as exc:  # UnidentifiedImageError, OSError (truncated), DecompressionBombError ...
+        raise ValueError(f"not a readable image ({type(exc).__name__}: {exc})") from None
+    return height, width
+
+
+def decode_image(data: bytes) -> np.ndarray:
+    """Encoded image bytes (JPEG, PNG) -> (H, W, 3) uint8; ValueError (image_size) when they
+    are not a readable image of at most MAX_IMAGE_SIDE a side."""
+    from PIL import Image  # noqa: PLC0415
+
+    image_size(data)
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            return np.asarray(im.convert("RGB"))
+    except Exception as exc:  # a corrupt body
+        raise ValueError(f"not a readable image ({type(exc).__name__}: {exc})") from None
 
 
 class Camera:
