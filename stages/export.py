@@ -8,6 +8,7 @@ LeRobot folder (one with meta/info.json) or an empty folder, never anything else
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -53,8 +54,9 @@ def run(cfg: ExportConfig) -> Path:
     """Export dataset `cfg.dataset` to `cfg.out`; return the folder written."""
     if cfg.format not in FORMATS:
         raise StageError(f"export format {cfg.format!r}: expected one of {', '.join(FORMATS)}")
-    if not (cfg.data_files_size_in_mb > 0):
-        raise StageError(f"--data-file-size-mb {cfg.data_files_size_in_mb}: must be > 0")
+    size = cfg.data_files_size_in_mb
+    if isinstance(size, bool) or not isinstance(size, (int, float)) or not (math.isfinite(size) and size > 0):
+        raise StageError(f"--data-file-size-mb {size}: must be a finite number > 0")
     t0 = time.perf_counter()
     try:
         folder = find_dataset(cfg.dataset)
@@ -94,4 +96,4 @@ def _add_manifest(tmp: Path, cfg: ExportConfig, inputs: dict, meta: dict, t0: fl
                                      wall_s=time.perf_counter() - t0,
                                      figures={"num_episodes": meta["num_episodes"],
                                               "num_steps": meta["num_steps"]})
-    path.write_text(json.dumps(side, indent=4, default=str) + "\n")
+    path.write_text(json.dumps(side, indent=4, default=str, allow_nan=False) + "\n")

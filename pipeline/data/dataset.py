@@ -87,8 +87,13 @@ def load_steps(folder: str | Path) -> Steps:
 
 
 def attach_extras(folder: str | Path, meta: dict, steps: Steps) -> Steps:
-    """`steps` with the dataset's initial states and camera frames (meta.json's cameras)."""
+    """`steps` with the dataset's initial states and camera frames (meta.json's cameras).
+    A file meta.json lists but the folder lacks is a DataError (the dataset is inconsistent),
+    never dropped silently."""
     steps.initial_states = read_initial_states(folder) or []
+    if meta.get("initial_state") and not steps.initial_states:
+        raise DataError(f"{Path(folder) / INITIAL_STATES_FILE}: missing, but meta.json lists initial states "
+                        "(the dataset is not consistent; re-ingest it)")
     if steps.initial_states and len(steps.initial_states) != steps.num_episodes:
         raise DataError(f"{Path(folder) / INITIAL_STATES_FILE}: {len(steps.initial_states)} rows for "
                         f"{steps.num_episodes} episodes")
