@@ -7,6 +7,7 @@ Data parallel: run it under torchrun, e.g.
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 from typing import Optional
 
@@ -30,6 +31,22 @@ def _dims(text: str) -> tuple[int, ...]:
     if not dims or min(dims) < 1:
         raise UserError(f"--down-dims {text!r}: expected a comma list of positive integers")
     return dims
+
+
+MAX_SEED = 2 ** 63 - 1      # torch and numpy take it; every seed derived from it is hashed (seed_for)
+
+
+def _check_numbers(seed: int, lr: float, weight_decay: float, gamma_scale: float, eps_scale: float) -> None:
+    """Numbers torch would refuse with a traceback, or train on into NaN: refused by name."""
+    if not 0 <= seed <= MAX_SEED:
+        raise UserError(f"--seed {seed}: must be in [0, {MAX_SEED}]")
+    if not (math.isfinite(lr) and lr > 0):
+        raise UserError(f"--lr {lr}: must be a finite number > 0")
+    if not (math.isfinite(weight_decay) and weight_decay >= 0):
+        raise UserError(f"--weight-decay {weight_decay}: must be a finite number >= 0")
+    for option, value in (("--gamma-scale", gamma_scale), ("--eps-scale", eps_scale)):
+        if not math.isfinite(value):
+            raise UserError(f"{option} {value}: must be a finite number")
 
 
 @contextlib.contextmanager
@@ -105,6 +122,7 @@ def train(
     normalizer.json, train.parquet and manifest.json under $BRIDGER_RUNS/NAME."""
     from stages import train as train_stage  # noqa: PLC0415  (torch: only when a command runs)
 
+    _check_numbers(seed=seed, lr=lr, weight_decay=weight_decay, gamma_scale=gamma_scale, eps_scale=eps_scale)
     cfg = train_stage.TrainRunConfig(
         dataset=dataset, method=method, source=source, interpolant=interpolant, power=power,
         gamma_scale=gamma_scale, eps_scale=eps_scale, velocity=velocity, score=score, times=times, sampler=sampler,

@@ -69,6 +69,7 @@ def load_run(folder: str | Path, device: str | torch.device = "cpu") -> LoadedRu
         config = json.loads((folder / "config.json").read_text())
         if not isinstance(config, dict):
             raise TypeError(f"a JSON {type(config).__name__}, not an object")
+        _check_config_types(config)
         pcfg = PolicyConfig.from_dict(config["policy"])
         spec = dict(config["net"])
         net = build_net(spec.pop("kind"), **spec)
@@ -90,6 +91,21 @@ def load_run(folder: str | Path, device: str | torch.device = "cpu") -> LoadedRu
         raise CheckpointError(f"{folder / 'model.safetensors'}: weights do not match config.json ({exc})") from None
     net = net.to(device).eval()
     return LoadedRun(Policy(pcfg, net), normalizer, config)
+
+
+_TEXT_KEYS = ("task", "env_id", "source", "dataset", "dataset_path", "data_kind", "cond")
+
+
+def _check_config_types(config: dict) -> None:
+    """The run config's keys that evaluation reads, of the types training writes (TypeError
+    naming the key otherwise): names and paths strings (or null), dimensions positive integers."""
+    for key in _TEXT_KEYS:
+        if config.get(key) is not None and not isinstance(config[key], str):
+            raise TypeError(f"{key!r} is {config[key]!r}: expected a string")
+    for key in ("obs_dim", "action_dim"):
+        value = config.get(key)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+            raise TypeError(f"{key!r} is {value!r}: expected a positive integer")
 
 
 def load_normalizer(path: Path, config: dict) -> Normalizer:

@@ -54,8 +54,9 @@ def write_json(path: str | Path, obj: Any) -> None:
     manifest.json, the last file of its folder) gets "outputs": every file then in its folder
     with its size and sha256 (`output_files`), which `manifest_is_current` checks."""
     path = Path(path)
-    if path.name == MANIFEST and isinstance(obj, dict) and "stage" in obj and "outputs" not in obj:
-        obj = {**obj, "outputs": output_files(path.parent)}
+    if path.name == MANIFEST and isinstance(obj, dict) and "stage" in obj:
+        if not isinstance(obj.get("outputs"), dict):
+            obj = {**obj, "outputs": output_files(path.parent)}
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
     tmp.write_text(json.dumps(obj, indent=2, sort_keys=False, default=_json_default) + "\n")
     os.replace(tmp, path)
@@ -82,11 +83,14 @@ def output_files(folder: str | Path) -> dict[str, dict]:
 
 def outputs_intact(out: str | Path, manifest: dict) -> bool:
     """Whether every output file `manifest` records is in `out` with its recorded size and
-    hash (files added since do not matter). A manifest that records none vouches for nothing."""
+    hash (files added since do not matter); an older manifest's list of names: those files are
+    there. A manifest that records no outputs vouches for nothing."""
     recorded = manifest.get("outputs")
+    out = Path(out)
+    if isinstance(recorded, list):       # an older manifest's file names (fit-source, toy): present
+        return all(isinstance(rel, str) and (out / rel).is_file() for rel in recorded)
     if not isinstance(recorded, dict):
         return False
-    out = Path(out)
     for rel, want in recorded.items():
         path = out / rel
         if not isinstance(want, dict) or path.is_symlink() or not path.is_file():

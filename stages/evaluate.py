@@ -253,6 +253,9 @@ def out_folder(cfg: EvalConfig) -> Path:
     return folder / "eval" if folder is not None else runs_dir() / f"eval-{ref_slug(cfg.target)}"
 
 
+MAX_SEED = (2 ** 63 - 1) // 10000 - 1        # seed * 10000 + episode (< 10000) fits in an int64
+
+
 def check_config(cfg: EvalConfig) -> None:
     for name in ("episodes", "envs", "env_workers"):
         if getattr(cfg, name) < 1:
@@ -261,6 +264,9 @@ def check_config(cfg: EvalConfig) -> None:
         raise StageError("--seeds: give at least one seed, e.g. --seeds 0,1,2")
     if min(cfg.seeds) < 0:
         raise StageError(f"--seeds: seeds must be >= 0 (got {min(cfg.seeds)})")
+    if max(cfg.seeds) > MAX_SEED:
+        raise StageError(f"--seeds: seeds must be at most {MAX_SEED} (got {max(cfg.seeds)}): episode keys "
+                         f"seed * 10000 + episode are 64-bit integers")
     for option, values in (("--seeds", cfg.seeds), ("--steps", cfg.steps)):
         if len(set(values)) != len(values):
             raise StageError(f"{option}: {','.join(map(str, values))} repeats a value (each would give the same "

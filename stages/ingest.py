@@ -195,6 +195,16 @@ def _cameras(cfg: IngestConfig, kind: str, where: str, task: Task | None, data: 
     return {spec.name: {**spec.info(HOW), "max_site_lag_m": report["max_site_lag_m"]}}
 
 
+def _check_log_times(fps, episodes, option: str) -> None:
+    """Row r of episodes.mcap is logged at r / fps in 64-bit nanoseconds: at most 1e9 per
+    second (one ns apart), and at least as many as keep the last row's time in range."""
+    rows = sum(len(e) for e in episodes)
+    ok = isinstance(fps, (int, float)) and not isinstance(fps, bool) and math.isfinite(fps) and fps > 0
+    if not (ok and 1 <= round(1e9 / fps) and rows * round(1e9 / fps) < 2 ** 63):
+        raise StageError(f"{option} {fps}: must be between {max(1e9 * rows / 2 ** 63, 1e-9):.3g} and 1e9 steps "
+                         f"per second for these {rows} steps (episodes.mcap logs times in 64-bit nanoseconds)")
+
+
 def _build(cfg: IngestConfig, progress) -> tuple[Steps, dict]:
     kind, where = parse_source(cfg.source)
     _camera(cfg)                       # a bad --camera or --camera-size fails before any work
@@ -205,6 +215,7 @@ def _build(cfg: IngestConfig, progress) -> tuple[Steps, dict]:
     # the source's own fps (a LeRobot dataset's) before the task's default
     fps = cfg.fps if cfg.fps is not None else \
         (data.info.get("fps") or (task.fps if task else 100.0))
+    _check_log_times(fps, data.episodes, "--fps" if cfg.fps is not None else f"{where}: fps")
     steps = Steps.from_episodes(data.episodes, fps, where=where)
     if task:
         _check_dims(steps, task, where)

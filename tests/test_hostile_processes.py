@@ -15,7 +15,7 @@ class _JobError(UserError):
     pass
 
 
-def _fails(progress):
+def _job_fails(progress):
     time.sleep(0.2)
     raise _JobError("job b: this job's own message")
 
@@ -30,7 +30,7 @@ def _sleeps(seconds, progress):
 def test_pool_raises_the_failing_jobs_own_error():
     """Six jobs on two workers: the second fails while the first still runs and the last ones
     wait; those are cancelled, and the error raised is the failing job's own."""
-    jobs = [Job("a", _sleeps, (2.0,)), Job("b", _fails, ())] + [Job(f"c{i}", _sleeps, (0.1,)) for i in range(4)]
+    jobs = [Job("a", _sleeps, (2.0,)), Job("b", _job_fails, ())] + [Job(f"c{i}", _sleeps, (0.1,)) for i in range(4)]
     with pytest.raises(_JobError, match="this job's own message"):
         run_jobs(jobs, workers=2)
 
@@ -86,3 +86,77 @@ def test_an_evaluation_whose_episodes_were_deleted_is_not_skipped(workdirs):
     assert res.exit_code == 2 and str(out) in res.output and not (out / "episodes.parquet").exists(), res.output
     res = invoke(*args, "--overwrite")
     assert res.exit_code == 0 and (out / "episodes.parquet").is_file(), res.output
+
+
+# --- 5. numeric options out of range: exit 2 naming the option, nothing written ----------------
+
+def _fails(result, says: str) -> None:
+    text = " ".join(result.output.replace("│", " ").split())
+    assert result.exit_code == 2, result.output + repr(result.exception)
+    assert says in text and "Traceback" not in result.output, result.output
+
+
+@pytest.mark.parametrize("fps", ["1e-12", "1e-9", "1e12"])
+def test_ingest_fps_whose_log_times_do_not_fit(tmp_path, workdirs, fps):
+    """MCAP log times are r / fps in uint64 nanoseconds: a tiny fps overflows them, a huge one
+    makes every step's time the same."""
+    from tests.cli import invoke
+    from tests.test_cli_inputs import _demos
+
+    _fails(invoke("ingest", f"dapg:{_demos(tmp_path)}", "--name", "x", "--fps", fps), "--fps")
+    assert list(workdirs[0].iterdir()) == []
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--seed", str(2 ** 64)], "--seed"), (["--seed", str(2 ** 63)], "--seed"),
+    (["--weight-decay", "nan"], "--weight-decay"), (["--weight-decay", "inf"], "--weight-decay"),
+    (["--weight-decay", "-1"], "--weight-decay"), (["--lr", "inf"], "--lr"), (["--lr", "nan"], "--lr"),
+    (["--gamma-scale", "inf"], "--gamma-scale"), (["--eps-scale", "inf"], "--eps-scale"),
+])
+def test_train_numbers_out_of_range(workdirs, args, says):
+    from tests.cli import invoke
+    from tests.test_train import MLP, SHORT, write_tiny_dataset
+
+    write_tiny_dataset(workdirs[0])
+    _fails(invoke("train", "tiny", *MLP, *SHORT, "--steps", "2", "--batch-size", "8", "--out", "r", *args), says)
+    assert list(workdirs[1].iterdir()) == []
+
+
+def test_train_largest_seed_is_accepted(workdirs):
+    from tests.cli import invoke
+    from tests.test_train import MLP, SHORT, write_tiny_dataset
+
+    write_tiny_dataset(workdirs[0])
+    res = invoke("train", "tiny", *MLP, *SHORT, "--steps", "2", "--batch-size", "8", "--out", "r",
+                 "--seed", str(2 ** 63 - 1))
+    assert res.exit_code == 0, res.output
+
+
+@pytest.mark.parametrize("seeds", ["461168601842738790", str(2 ** 63 // 10000)])
+def test_evaluate_seeds_whose_episode_keys_overflow(workdirs, seeds):
+    """Episode keys are seed * 10000 + episode, int64 in episodes.parquet and the generators."""
+    from tests.cli import invoke
+    from tests.test_evaluate import tiny_run
+
+    tiny_run(workdirs[1] / "tiny")
+    _fails(invoke("evaluate", "tiny", "--steps", "1", "--episodes", 1, "--seeds", seeds, "--out", "e"), "--seeds")
+    assert not (workdirs[1] / "e").exists()
+
+
+@pytest.mark.parametrize("key, value", [("env_id", 5), ("task", ["adroit-door"]), ("window", "big"),
+                                        ("dataset", 3), ("obs_dim", "39"), ("source", {"a": 1})])
+def test_evaluate_run_config_of_the_wrong_types(workdirs, key, value):
+    import json
+
+    from tests.cli import invoke
+    from tests.test_evaluate import tiny_run
+
+    run = tiny_run(workdirs[1] / "tiny")
+    conf = json.loads((run / "config.json").read_text())
+    conf[key] = value
+    (run / "config.json").write_text(json.dumps(conf))
+    _fails(invoke("evaluate", "tiny", "--steps", "1", "--episodes", 1, "--seeds", "0", "--out", "e"),
+           f"{run / 'config.json'}")
+    res = invoke("evaluate", "tiny", "--steps", "1", "--episodes", 1, "--seeds", "0", "--out", "e")
+    assert key in " ".join(res.output.split()), res.output
+    assert not (workdirs[1] / "e").exists()
