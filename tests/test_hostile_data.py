@@ -383,3 +383,50 @@ def test_export_without_a_content_record_claims_nothing(workdirs, exported):
     assert res.exit_code == 0, res.output
     prov = load_meta(workdirs[0] / "old")["provenance"]
     assert "exported_from" not in prov and "unverified_export_claim" in prov
+
+
+# --- further cases tried: episode metadata and features of the wrong types -----------------
+
+EPISODES_FILE = "meta/episodes/chunk-000/file-000.parquet"
+
+
+@pytest.mark.parametrize("column,values", [
+    ("tasks", pa.array([{"a": 1}] * 4)),
+    ("tasks", pa.array([[1], [2], [3], [4]])),
+    ("dataset_from_index", pa.array(["0", "6", "7", "16"])),
+    ("dataset_from_index", pa.array([0, None, 7, 16], pa.int64())),
+    ("dataset_to_index", pa.array([0.5, 1.5, 2.5, 3.5])),
+], ids=["tasks-struct", "tasks-ints", "from-strings", "from-null", "to-floats"])
+def test_episode_metadata_of_the_wrong_types_is_refused(workdirs, exported, column, values):
+    path = exported / EPISODES_FILE
+    t = pq.read_table(path)
+    pq.write_table(t.set_column(t.column_names.index(column), column, values), path)
+    fails(workdirs, "ingest", f"lerobot:{exported}", "--name", "x", says=f"{path}: column {column}")
+
+
+def test_image_feature_of_an_odd_shape_is_skipped(workdirs, exported):
+    edit_json(exported / "meta/info.json",
+              lambda info: info["features"]["observation.images.cam"].__setitem__("shape", [3]))
+    res = invoke("ingest", f"lerobot:{exported}", "--name", "x")
+    assert res.exit_code == 0, (res.output, res.exception)
+    meta = load_meta(workdirs[0] / "x")
+    assert meta["cameras"] == {} and meta["provenance"]["skipped_features"] == ["observation.images.cam"]
+
+
+def test_video_feature_with_any_name_is_skipped(workdirs, exported):
+    """Video features are not read, so their names are not file names here."""
+    edit_json(exported / "meta/info.json", lambda info: info["features"].__setitem__(
+        "observation.images.wrist cam/left", {"dtype": "video", "shape": [8, 8, 3], "names": None}))
+    res = invoke("ingest", f"lerobot:{exported}", "--name", "x")
+    assert res.exit_code == 0, (res.output, res.exception)
+    assert "observation.images.wrist cam/left" in load_meta(workdirs[0] / "x")["provenance"]["skipped_features"]
+
+
+def test_sidecar_camera_info_cannot_contradict_the_frames(workdirs, exported):
+    """bridger.json's camera record keeps its notes, but height, width and format are the frames'."""
+    edit_json(exported / "meta/bridger.json", lambda side: side["cameras"]["cam"].update(
+        format=5, height="x", width=1e9, rendered="notes kept"))
+    res = invoke("ingest", f"lerobot:{exported}", "--name", "x")
+    assert res.exit_code == 0, (res.output, res.exception)
+    cam = load_meta(workdirs[0] / "x")["cameras"]["cam"]
+    assert (cam["height"], cam["width"], cam["format"], cam["rendered"]) == (16, 16, "jpeg", "notes kept")

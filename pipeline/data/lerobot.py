@@ -504,8 +504,8 @@ def _check_info(info, path: Path) -> tuple[dict, float]:
     _check_template(info["data_path"], "data_path", path, {"chunk_index", "file_index"})
     if info.get("video_path") is not None:      # not read (videos are skipped), but never trusted
         _check_template(info["video_path"], "video_path", path, {"video_key", "chunk_index", "file_index"})
-    for key, ft in features.items():
-        if key.startswith(IMAGES) and isinstance(ft, dict) and ft.get("dtype") in ("image", "video"):
+    for key, ft in features.items():     # image features become frames/NAME.parquet (videos are not read)
+        if key.startswith(IMAGES) and isinstance(ft, dict) and ft.get("dtype") == "image":
             from pipeline.envs.camera import CAMERA_NAME_RULE, is_camera_name  # noqa: PLC0415
 
             if not is_camera_name(key[len(IMAGES):]):
@@ -566,9 +566,14 @@ def _read_episodes_meta(folder: Path) -> tuple[list[dict], list[Path]]:
         keep = need + [c for c in ("dataset_from_index", "dataset_to_index", "tasks")
                        if c in t.column_names]
         t = t.select(keep)
-        for c in need:
-            if not pa.types.is_integer(t.schema.field(c).type) or t.column(c).null_count:
-                raise DataError(f"{path}: column {c} is {t.schema.field(c).type} with "
+        for c in keep:
+            typ = t.schema.field(c).type
+            if c == "tasks":
+                if not (pa.types.is_list(typ) or pa.types.is_large_list(typ)) or \
+                        not (pa.types.is_string(typ.value_type) or pa.types.is_large_string(typ.value_type)):
+                    raise DataError(f"{path}: column tasks is {typ}; LeRobot writes a list of task strings")
+            elif not pa.types.is_integer(typ) or t.column(c).null_count:
+                raise DataError(f"{path}: column {c} is {typ} with "
                                 f"{t.column(c).null_count} nulls; LeRobot writes int64")
         rows += t.to_pylist()
     rows.sort(key=lambda r: r["episode_index"])
@@ -791,10 +796,12 @@ def read_lerobot(folder: str | Path) -> SourceData:
         "success_labels": side["success_labels"] if isinstance(side.get("success_labels"), bool)
         else SUCCESS in features, "task": side.get("task"), "tasks": tasks,
         "robot_type": info.get("robot_type"), "origin": origin, "unverified_origin": claim,
-        "cameras": {k[len(IMAGES):]: cameras.get(k[len(IMAGES):]) or {
-            "height": features[k]["shape"][0], "width": features[k]["shape"][1],
-            "format": _image_format(episodes[0].frames[k[len(IMAGES):]][0]), "rendered": "read from LeRobot"}
-            for k in images},
+        # bridger.json's notes on a camera (how it was rendered, ...), but its size and format
+        # are the frames' own, checked above
+        "cameras": {k[len(IMAGES):]: {**(cameras.get(k[len(IMAGES):]) or {"rendered": "read from LeRobot"}),
+                                      "height": features[k]["shape"][0], "width": features[k]["shape"][1],
+                                      "format": _image_format(episodes[0].frames[k[len(IMAGES):]][0])}
+                    for k in images},
         "license": (origin or {}).get("license"),
         "skipped_features": sorted(k for k, ft in features.items()
                                    if k not in wanted and k != "task_index"),
