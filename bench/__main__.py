@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 MODULES = ["bench.sampling", "bench.training", "bench.data", "bench.rollout", "bench.grasp", "bench.grasp_model",
-           "bench.score"]
+           "bench.score", "bench.coupling"]
 
 
 def main() -> None:

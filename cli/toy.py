@@ -47,6 +47,7 @@ def toy(
     sampler: Optional[str] = typer.Option(None, "--sampler", help="BRIDGeR sampler: jump | ode | sde | heun | published [default: jump]."),
     velocity: Optional[str] = typer.Option(None, "--velocity", help="What BRIDGeR's network predicts: target | decomposed | standard | endpoints [default: target]."),
     score: Optional[bool] = typer.Option(None, "--score/--no-score", help="Train BRIDGeR's score head [default: where the sampler needs it: sde, published]."),
+    coupling: Optional[str] = typer.Option(None, "--coupling", help="BRIDGeR's training pairs: independent | ot (minibatch optimal transport) [default: independent]."),
     fig_steps: Optional[int] = typer.Option(None, "--fig-steps", help="K of the runs in the step-grid figures [default: 10]."),
     hidden: Optional[int] = typer.Option(None, "--hidden", help="MLP width [default: 128]."),
     threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads per model [default: 1]."),
@@ -62,7 +63,8 @@ def toy(
         interpolants=_names("--interpolants", interpolants),
         gamma_scales=_numbers("--gamma-scales", gamma_scales, float), eps_scale=eps_scale,
         steps=_numbers("--steps", steps, int), seeds=_numbers("--seeds", seeds, int), train_steps=train_steps,
-        n_samples=n_samples, ddim=False if no_ddim else None, sampler=sampler, velocity=velocity, score=score, fig_steps=fig_steps,
+        n_samples=n_samples, ddim=False if no_ddim else None, sampler=sampler, velocity=velocity, score=score, coupling=coupling,
+        fig_steps=fig_steps,
         hidden=hidden, threads=threads, workers=workers, overwrite=overwrite)
     path = stage.run(cfg)
     typer.echo(str(path))

@@ -16,6 +16,7 @@ import polars as pl
 import torch
 
 from pipeline import viz
+from pipeline.bridge.couplings import ot_pair
 from pipeline.bridge.ddim import DDIMConfig
 from pipeline.bridge.policy import Policy, PolicyConfig
 from pipeline.bridge.schedules import Interpolant
@@ -112,9 +113,13 @@ def train_and_evaluate(cfg, spec: ModelSpec, reference: torch.Tensor, on_log=Non
     policy = Policy(pcfg, net)
     target, source, uses_source = spec.target, spec.source, pcfg.uses_source
 
+    pair = ot_pair if (uses_source and cfg.coupling == "ot") else None
+
     def batch_fn(batch_size: int, generator: torch.Generator):
         a1 = as_actions(sample_target(target, batch_size, generator))
         a0 = as_actions(sample_source(source, target, batch_size, generator)) if uses_source else None
+        if pair is not None:
+            a0 = pair(a1, a0)          # the batch's source draws, permuted by exact minibatch OT
         return a1, None, a0
 
     tcfg = TrainConfig(steps=cfg.train_steps, batch_size=cfg.batch_size, lr=cfg.lr,
@@ -142,7 +147,8 @@ def train_and_evaluate(cfg, spec: ModelSpec, reference: torch.Tensor, on_log=Non
         out.rows.append(dict(
             target=target, source=source, method=spec.method, interpolant=spec.interpolant,
             gamma_scale=spec.gamma_scale, eps_scale=cfg.eps_scale if spec.method == "bridger" else None,
-            sampler=cfg.sampler if spec.method == "bridger" else "ddim", steps=K, seed=spec.seed,
+            sampler=cfg.sampler if spec.method == "bridger" else "ddim",
+            coupling=cfg.coupling if spec.method == "bridger" else None, steps=K, seed=spec.seed,
             train_steps=cfg.train_steps, n_samples=cfg.n_samples, final_loss=out.final_loss,
             emd_source=emd_source, emd_generated=emd(as_points(a1), reference)))
     return out

@@ -81,6 +81,7 @@ class ToyConfig:
     velocity: str = PolicyConfig.velocity
     score: bool | None = None    # train BRIDGeR's score head (None: policy.default_score)
     fig_steps: int = 10          # K of the runs drawn in Figs. 3, 5, 6 (nearest K in `steps`)
+    coupling: str = "independent"  # BRIDGeR's training pairs: independent | ot (pipeline/bridge/couplings.py)
     hidden: int = 128
     depth: int = 3
     batch_size: int = 256
@@ -107,6 +108,9 @@ class ToyConfig:
 
 
 def _bad(option: str, value, accepted: str) -> StageError:
+TOY_COUPLINGS = ("independent", "ot")   # posterior needs a CVAE source: not in the 2D study
+
+
     return StageError(f"{option}: {value!r} is not valid; accepted: {accepted}")
 
 
@@ -129,6 +133,8 @@ def validate(cfg: ToyConfig) -> list[str]:
     if cfg.sampler not in SAMPLERS:
         raise _bad("--sampler", cfg.sampler, ", ".join(SAMPLERS))
     if cfg.velocity not in VELOCITIES or (cfg.velocity == "standard" and cfg.sampler == "jump"):
+    if cfg.coupling not in TOY_COUPLINGS:
+        raise _bad("--coupling", cfg.coupling, ", ".join(TOY_COUPLINGS))
         raise _bad("--velocity", cfg.velocity, ", ".join(v for v in VELOCITIES
                                                          if v != "standard" or cfg.sampler != "jump"))
     _distinct("--gamma-scales", cfg.gamma_scales,
