@@ -168,9 +168,40 @@ def ray_init():
         raise UserError("--executor ray: Ray is not installed (pip install -e '.[ray]')") from None
     if not ray.is_initialized():
         address = os.environ.get("RAY_ADDRESS")
+        if address:
+            probe_ray_address(address)
         ray.init(address=address or None, num_cpus=None if address else (os.cpu_count() or 1),
                  include_dashboard=False, log_to_driver=False, configure_logging=False)
     return ray
+
+
+RAY_PROBE_TIMEOUT_S = 10.0
+
+
+def probe_ray_address(address: str, timeout: float = RAY_PROBE_TIMEOUT_S) -> None:
+    """Refuse (UserError naming RAY_ADDRESS) an address where nothing accepts a TCP connection
+    within `timeout`: ray.init would retry "Failed to connect to GCS" for many minutes. "auto"
+    and "local" are Ray's own words and are left to it."""
+    import socket  # noqa: PLC0415
+
+    from pipeline.errors import UserError  # noqa: PLC0415
+
+    if address in ("auto", "local"):
+        return
+    where = address.split("://", 1)[1] if "://" in address else address
+    host, _, port = where.rstrip("/").rpartition(":")
+    host = host.strip("[]")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise UserError(f"RAY_ADDRESS={address}: expected HOST:PORT of a Ray cluster's head (e.g. 10.0.0.5:6379), "
+                        f"or unset it to start Ray on this machine")
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout):
+            pass
+    except OSError as exc:
+        reason = "no answer" if isinstance(exc, TimeoutError) else (exc.strerror or str(exc))
+        raise UserError(f"RAY_ADDRESS={address}: no Ray cluster reachable at {host}:{port} ({reason} within "
+                        f"{timeout:g} s); start one there (ray start --head), or unset RAY_ADDRESS to run Ray on "
+                        f"this machine") from None
 
 
 def _run_ray(jobs: list[Job], report: Progress, threads: int) -> dict:

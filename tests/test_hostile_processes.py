@@ -4,11 +4,14 @@ Each case: one line naming the file or option, exit 2, nothing left running or h
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import pytest
 
 from pipeline.errors import UserError
 from pipeline.parallel import Job, run_jobs
+
+REPO = Path(__file__).resolve().parent.parent
 
 
 class _JobError(UserError):
@@ -160,3 +163,41 @@ def test_evaluate_run_config_of_the_wrong_types(workdirs, key, value):
     res = invoke("evaluate", "tiny", "--steps", "1", "--episodes", 1, "--seeds", "0", "--out", "e")
     assert key in " ".join(res.output.split()), res.output
     assert not (workdirs[1] / "e").exists()
+
+
+# --- 4. an unreachable Ray cluster: a bounded wait and one line naming RAY_ADDRESS -------------
+
+def test_unreachable_ray_address_is_a_prompt_error_naming_it(tmp_path):
+    """RAY_ADDRESS=127.0.0.1:1 (loopback; nothing listens on port 1): exit 2 naming RAY_ADDRESS,
+    well within a minute (ray.init alone retries "Failed to connect to GCS" for many minutes)."""
+    pytest.importorskip("ray", reason="the optional extra .[ray] (make install installs it)")
+    import os
+    import subprocess
+    import sys
+
+    code = ("import sys\n"
+            "from pipeline.errors import UserError\n"
+            "from pipeline.parallel import Job, run_jobs\n"
+            "try:\n"
+            "    run_jobs([Job('a', print, ())], 1, executor='ray')\n"
+            "except UserError as exc:\n"
+            "    print('Error:', exc)\n"
+            "    sys.exit(exc.exit_code)\n")
+    env = {**os.environ, "RAY_ADDRESS": "127.0.0.1:1"}
+    t0 = time.monotonic()
+    try:
+        res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=100,
+                             cwd=str(REPO))
+    except subprocess.TimeoutExpired:
+        pytest.fail("run_jobs on Ray with an unreachable RAY_ADDRESS still waits after 100 s")
+    assert time.monotonic() - t0 < 60
+    assert res.returncode == 2, res.stdout + res.stderr
+    assert "RAY_ADDRESS=127.0.0.1:1" in res.stdout and "Traceback" not in res.stderr, res.stdout + res.stderr
+
+
+@pytest.mark.parametrize("address", ["127.0.0.1", "127.0.0.1:x", "ray://127.0.0.1:99999"])
+def test_malformed_ray_address_is_named(address):
+    from pipeline.parallel import probe_ray_address
+
+    with pytest.raises(UserError, match=f"RAY_ADDRESS={address}: expected HOST:PORT"):
+        probe_ray_address(address)
