@@ -430,3 +430,17 @@ def test_sidecar_camera_info_cannot_contradict_the_frames(workdirs, exported):
     assert res.exit_code == 0, (res.output, res.exception)
     cam = load_meta(workdirs[0] / "x")["cameras"]["cam"]
     assert (cam["height"], cam["width"], cam["format"], cam["rendered"]) == (16, 16, "jpeg", "notes kept")
+
+
+@pytest.mark.parametrize("key", ["terminations", "truncations", "infos/success"])
+@pytest.mark.parametrize("use_package", ["0", "1"])
+def test_minari_flags_that_are_not_flags_are_refused(tmp_path, workdirs, monkeypatch, use_package, key):
+    from pipeline.data import readers
+
+    monkeypatch.setattr(readers, "_have_minari", lambda: use_package == "1")
+    data = write_minari(tmp_path, "ns/flags-v0", make_episodes([4, 5]))
+    with h5py.File(data / "main_data.hdf5", "a") as f:
+        n = len(f[f"episode_1/{key}"])
+        del f[f"episode_1/{key}"]
+        f[f"episode_1/{key}"] = np.full(n, np.nan)
+    fails(workdirs, "ingest", f"minari:{data}", "--name", "x", says="episode_1")

@@ -646,7 +646,7 @@ def _flags(table: pa.Table, name: str, where: Path) -> np.ndarray | None:
     bad = ~((x == 0) | (x == 1))
     if bad.any():
         k = int(np.argmax(bad))
-        raise DataError(f"{where}: column {name} holds {x[k]!r} (row {k} of the episode); "
+        raise DataError(f"{where}: column {name} holds {x[k].item()!r} (row {k} of the episode); "
                         "a flag is true/false, or a number 0 or 1")
     return x.astype(bool)
 

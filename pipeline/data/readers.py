@@ -40,9 +40,11 @@ def check_seed(value, where: str) -> int | None:
     1e30, -1) is a DataError naming `where`, never truncated or wrapped."""
     if value is None:
         return None
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+    if isinstance(value, np.generic):           # numpy scalars (h5py attributes) as Python numbers
+        value = value.item()
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise DataError(f"{where}: {value!r} is not an integer reset seed")
-    if isinstance(value, (float, np.floating)):
+    if isinstance(value, float):
         if not (math.isfinite(value) and float(value).is_integer()):
             raise DataError(f"{where}: {value!r} is not an integer reset seed")
     seed = int(value)
@@ -132,8 +134,9 @@ def _minari_episode(obs, actions, rewards, terms, truncs, success, where: str) -
     if len(obs) != n + 1:
         raise DataError(f"{where}: {len(obs)} observations for {n} actions; Minari stores N+1")
     if success is not None:
-        success = np.asarray(success)
+        success = flag_column(success, f"{where}: infos/success")
         success = success[1:] if len(success) == n + 1 else success
+    terms, truncs = flag_column(terms, f"{where}: terminations"), flag_column(truncs, f"{where}: truncations")
     return Episode.build(obs[:-1], actions, rewards, terms, truncs, success, where=where)
 
 
@@ -321,19 +324,24 @@ def read_d4rl(path: str | Path) -> SourceData:
                       info={"format": "d4rl-hdf5", "success_labels": success is not None})
 
 
-def _d4rl_flags(value, key: str, path: Path) -> np.ndarray:
-    """A (N,) column of episode flags as bool: stored as bool, or numbers that are all 0 or 1.
-    Anything else (byte strings, NaN, 2) is a DataError, not read as `bool(x)`."""
+def flag_column(value, what: str) -> np.ndarray:
+    """A column of per-step flags (terminal, timeout, success) as bool: stored as bool, or as
+    numbers that are all 0 or 1. Anything else (byte strings, NaN, 2) is a DataError naming
+    `what` (the file and the column), never read as `bool(x)` (b"no" and NaN are True)."""
     x = np.asarray(value)
     if x.dtype == bool:
         return x
     if not (np.issubdtype(x.dtype, np.integer) or np.issubdtype(x.dtype, np.floating)):
-        raise DataError(f"{path}: '{key}' holds {x.dtype} values; a flag is bool or a number 0/1")
+        raise DataError(f"{what} holds {x.dtype} values; a flag is bool or a number 0/1")
     bad = ~((x == 0) | (x == 1))
     if bad.any():
-        k = int(np.argmax(bad))
-        raise DataError(f"{path}: '{key}' holds {x[k]!r} at step {k}; a flag is bool or a number 0/1")
+        k = int(np.argmax(bad.reshape(-1)))
+        raise DataError(f"{what} holds {x.reshape(-1)[k].item()!r} at step {k}; a flag is bool or a number 0/1")
     return x.astype(bool)
+
+
+def _d4rl_flags(value, key: str, path: Path) -> np.ndarray:
+    return flag_column(value, f"{path}: '{key}'")
 
 
 def _d4rl_env_id(value, path: Path, key: str) -> str | None:
