@@ -201,3 +201,94 @@ def test_malformed_ray_address_is_named(address):
 
     with pytest.raises(UserError, match=f"RAY_ADDRESS={address}: expected HOST:PORT"):
         probe_ray_address(address)
+
+
+# --- 1. kill -9 of the parent: no worker outlives it ------------------------------------------
+
+def _children() -> dict[int, list[int]]:
+    """{ppid: [pid, ...]} of every live (not zombie) process, from /proc."""
+    import os
+
+    out: dict[int, list[int]] = {}
+    for name in os.listdir("/proc"):
+        if not name.isdigit():
+            continue
+        try:
+            stat = open(f"/proc/{name}/stat").read()
+        except OSError:
+            continue
+        state, ppid = stat.rpartition(")")[2].split()[:2]
+        if state not in ("Z", "X"):
+            out.setdefault(int(ppid), []).append(int(name))
+    return out
+
+
+def _descendants(pid: int) -> set[int]:
+    tree, seen, todo = _children(), set(), [pid]
+    while todo:
+        for child in tree.get(todo.pop(), []):
+            if child not in seen:
+                seen.add(child)
+                todo.append(child)
+    return seen
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return open(f"/proc/{pid}/cmdline", "rb").read().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return ""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = open(f"/proc/{pid}/stat").read().rpartition(")")[2].split()[0]
+    except OSError:
+        return False
+    return state not in ("Z", "X")
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="finds the children through /proc (Linux)")
+def test_kill_9_of_evaluate_leaves_no_env_worker_alive(tmp_path):
+    """`bridger evaluate --env-workers 2`, killed with SIGKILL while its two workers step their
+    episodes: within 5 s no process it started (workers, queue helpers, resource tracker) lives."""
+    import os
+    import signal
+    import subprocess
+
+    from tests.test_evaluate import tiny_run
+
+    runs = tmp_path / "runs"
+    tiny_run(runs / "tiny")
+    env = {**os.environ, "BRIDGER_RUNS": str(runs), "BRIDGER_DATASETS": str(tmp_path / "datasets"),
+           "MUJOCO_GL": "egl", "RERUN_ANALYTICS": "false"}
+    proc = subprocess.Popen([str(REPO / ".venv" / "bin" / "bridger"), "evaluate", "tiny", "--steps", "1",
+                             "--episodes", "400", "--seeds", "0", "--envs", "1", "--env-workers", "2", "--out", "e"],
+                            env=env, cwd=str(tmp_path), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    started: set[int] = set()
+    try:
+        deadline, workers = time.monotonic() + 60, []
+        while time.monotonic() < deadline and proc.poll() is None:
+            workers = [p for p in _descendants(proc.pid) if "spawn_main" in _cmdline(p)]
+            if len(workers) >= 2:
+                break
+            time.sleep(0.2)
+        assert len(workers) >= 2, f"the two env workers never started (exit {proc.poll()})"
+        time.sleep(4)                          # past their start-up: into the episodes
+        started |= _descendants(proc.pid)
+        assert all(_alive(p) for p in workers), "a worker ended before the kill"
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline and any(_alive(p) for p in started):
+            time.sleep(0.1)
+        left = {p: _cmdline(p)[:120] for p in started if _alive(p)}
+        assert not left, f"alive 5 s after the parent's kill -9: {left}"
+    finally:                                   # whatever this test started and is still there goes
+        started |= _descendants(proc.pid) if proc.poll() is None else set()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for p in started:
+            if _alive(p):
+                os.kill(p, signal.SIGKILL)
