@@ -28,6 +28,11 @@ def _sleeps(seconds, progress):
     return seconds
 
 
+def _nested(seconds, progress):
+    """A job that runs two jobs of its own in workers (as the demo's evaluations may)."""
+    return run_jobs([Job("x", _sleeps, (seconds,)), Job("y", _sleeps, (seconds,))], workers=2)
+
+
 # --- 2. a failed job in the pool: its own error, not CancelledError -----------------------------
 
 def test_pool_raises_the_failing_jobs_own_error():
@@ -285,6 +290,48 @@ def test_kill_9_of_evaluate_leaves_no_env_worker_alive(tmp_path):
         left = {p: _cmdline(p)[:120] for p in started if _alive(p)}
         assert not left, f"alive 5 s after the parent's kill -9: {left}"
     finally:                                   # whatever this test started and is still there goes
+        started |= _descendants(proc.pid) if proc.poll() is None else set()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for p in started:
+            if _alive(p):
+                os.kill(p, signal.SIGKILL)
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="finds the children through /proc (Linux)")
+def test_kill_9_of_a_job_runner_leaves_no_worker_alive_nested_ones_too(tmp_path):
+    """The demo's pool (two trainings at once), each job with a pool of its own: kill -9 of
+    the top process ends every worker at every level within 5 s."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    code = ("from pipeline.parallel import Job, run_jobs\n"
+            "from tests.test_hostile_processes import _nested\n"
+            "run_jobs([Job('a', _nested, (300,)), Job('b', _nested, (300,))], workers=2)\n")
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=str(REPO), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    started: set[int] = set()
+    try:
+        deadline, workers = time.monotonic() + 90, []
+        while time.monotonic() < deadline and proc.poll() is None:
+            workers = [p for p in _descendants(proc.pid) if "spawn_main" in _cmdline(p)]
+            if len(workers) >= 6:
+                break
+            time.sleep(0.2)
+        assert len(workers) >= 6, f"2 + 2 x 2 workers never started ({len(workers)}; exit {proc.poll()})"
+        time.sleep(2)
+        started |= _descendants(proc.pid)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline and any(_alive(p) for p in started):
+            time.sleep(0.1)
+        left = {p: _cmdline(p)[:120] for p in started if _alive(p)}
+        assert not left, f"alive 5 s after the parent's kill -9: {left}"
+    finally:
         started |= _descendants(proc.pid) if proc.poll() is None else set()
         if proc.poll() is None:
             proc.kill()
