@@ -444,3 +444,16 @@ def test_minari_flags_that_are_not_flags_are_refused(tmp_path, workdirs, monkeyp
         del f[f"episode_1/{key}"]
         f[f"episode_1/{key}"] = np.full(n, np.nan)
     fails(workdirs, "ingest", f"minari:{data}", "--name", "x", says="episode_1")
+
+
+# --- meta.json statistics of the wrong types (read by export and verify) ------------------------
+
+@pytest.mark.parametrize("stats", [[], {"observation": 5}, "x", {"observation": {"min": "a"}},
+                                   {"observation": {"min": [[1, 2]]}}], ids=str)
+def test_meta_stats_of_the_wrong_types(workdirs, tmp_path, stats):
+    folder = make_dataset(workdirs[0], "toy")
+    edit_json(folder / "meta.json", lambda m: m.__setitem__("stats", stats))
+    fails(workdirs, "export", "lerobot", "toy", "--out", tmp_path / "o", says=f"{folder / 'steps.parquet'}")
+    res = invoke("datasets", "verify", "toy")
+    assert res.exit_code != 0 and res.exception is None or isinstance(res.exception, SystemExit), res.output
+    assert "Traceback" not in res.output and "stats" in res.output, res.output

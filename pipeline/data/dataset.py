@@ -128,7 +128,8 @@ def load_checked_steps(folder: str | Path, meta: dict) -> Steps:
     for name in ("observation", "action"):
         x = getattr(steps, name).astype(np.float64)
         for stat, value in (("min", x.min(0)), ("max", x.max(0))):
-            have = (stats.get(name) or {}).get(stat)
+            per = stats.get(name)
+            have = per.get(stat) if isinstance(per, dict) else None
             try:
                 same = have is not None and np.allclose(np.asarray(have, dtype=np.float64), value,
                                                         rtol=1e-9, atol=1e-12)
@@ -153,13 +154,20 @@ def load_checked_steps(folder: str | Path, meta: dict) -> Steps:
     return steps
 
 
-def _stats_differences(stats: dict, want: dict) -> list[str]:
+def _stats_differences(stats, want: dict) -> list[str]:
+    """meta.json's `stats` against those recomputed; a value of the wrong type or shape (a
+    list for the object, a string for numbers) is a difference, not an exception."""
     out = []
+    stats = stats if isinstance(stats, dict) else {}
     for column, per_stat in want.items():
+        per = stats.get(column) if isinstance(stats.get(column), dict) else {}
         for stat, values in per_stat.items():
-            have = stats.get(column, {}).get(stat)
-            if have is None or len(have) != len(values) or \
-                    not np.allclose(have, values, rtol=1e-9, atol=1e-12):
+            try:
+                have = np.asarray(per.get(stat), dtype=np.float64)
+                same = have.shape == np.shape(values) and np.allclose(have, values, rtol=1e-9, atol=1e-12)
+            except (TypeError, ValueError):
+                same = False
+            if not same:
                 out.append(f"meta.json stats.{column}.{stat} differ from the data")
     return out
 
