@@ -93,7 +93,7 @@ def evaluate(
 def report(
     inputs: List[str] = typer.Argument(..., help="evaluation folders, or runs (their eval/ is used)"),
     out: Optional[str] = typer.Option(None, help="output folder (default $BRIDGER_RUNS/report)"),
-    overwrite: bool = typer.Option(True, help="replace an existing report folder"),
+    overwrite: bool = typer.Option(False, help="replace an earlier report at --out (never any other folder)"),
 ) -> None:
     """A table in the layout of the paper's Table I and a success-vs-K plot."""
     from stages import report as stage  # noqa: PLC0415

@@ -3,11 +3,14 @@ rename it into place when complete, so an interrupted writer leaves nothing half
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import shutil
 import uuid
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Callable, Iterable, Iterator
+
+from pipeline.errors import UserError
 
 
 def _umask() -> int:
@@ -40,34 +43,105 @@ def stale_temporaries(final: str | Path) -> list[Path]:
                   for p in final.parent.glob(pattern))
 
 
-@contextlib.contextmanager
-def atomic_dir(final: str | Path, overwrite: bool = False,
-               exists: Callable[[Path], Exception] | None = None) -> Iterator[Path]:
-    """Yield a temporary folder beside `final`; rename it to `final` when the block succeeds.
+def _remove(path: Path) -> None:
+    """Remove a folder, a file or a symbolic link (never what the link points to)."""
+    if path.is_symlink() or not path.is_dir():
+        path.unlink(missing_ok=True)
+    else:
+        shutil.rmtree(path, ignore_errors=True)
 
-    On any exception the temporary folder is removed and `final` is untouched. When `final`
-    exists and not `overwrite`, raise `exists(final)` (default FileExistsError), both before
-    the block and at the rename: a folder that appeared meanwhile is never replaced.
-    """
+
+def tidy_temporaries(final: str | Path) -> None:
+    """What an interrupted `atomic_dir` of `final` left behind, put right (call it holding
+    `final`'s output lock, so no live writer owns them). A writer killed between its two
+    renames (final -> .old-*, .tmp-* -> final) left no `final` and the old data in .old-*:
+    that is renamed back, since the new folder never got into place. Then every .tmp-* (a
+    folder a writer never finished or never renamed) and every other .old-* goes."""
+    final = Path(final)
+    stale = stale_temporaries(final)
+    olds = [p for p in stale if p.name.startswith(f".{final.name}.old-")]
+    if olds and not os.path.lexists(final):
+        newest = max(olds, key=lambda p: p.lstat().st_mtime_ns)
+        os.rename(newest, final)
+        stale.remove(newest)
+    for p in stale:
+        _remove(p)
+
+
+def output_kind(folder: str | Path) -> str | None:
+    """The stage that wrote output folder `folder` (its manifest.json's "stage"), None when
+    it has no readable manifest."""
+    try:
+        stage = json.loads((Path(folder) / "manifest.json").read_text()).get("stage")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return stage if isinstance(stage, str) else None
+
+
+def check_replaceable(final: str | Path, overwrite: bool, kinds: str | Iterable[str] | None,
+                      exists: Callable[[Path], Exception] | None = None) -> None:
+    """Refuse to write output folder `final` over what is there. Nothing there (not even a
+    broken symbolic link): fine. Otherwise, without `overwrite`: `exists(final)`. With it, only
+    an earlier output of one of `kinds` (a folder whose manifest.json names that stage; kinds
+    None: any folder) or an empty folder may be replaced: a file, a dataset, a user's own
+    folder are refused (UserError), whatever the flag says."""
     final = Path(final)
     refuse = exists or (lambda p: FileExistsError(f"{p}: already exists"))
-    if final.exists() and not overwrite:
+    if final.is_symlink() and not final.exists():
+        raise UserError(f"{final}: is a broken symbolic link (to {os.readlink(final)}); "
+                        f"remove it or choose another name")
+    if not final.exists():
+        return
+    if not final.is_dir():
+        raise UserError(f"{final}: is a file, not an output folder; an output folder never replaces "
+                        f"a file (choose another name, or move the file away)")
+    if not overwrite:
         raise refuse(final)
+    if kinds is None:
+        return
+    kinds = (kinds,) if isinstance(kinds, str) else tuple(kinds)
+    if output_kind(final) in kinds or not any(final.iterdir()):
+        return
+    found = output_kind(final)
+    what = (f"its manifest.json says stage {found!r}" if found else
+            "a dataset (it has meta.json)" if (final / "meta.json").is_file() else "it has no manifest.json")
+    raise UserError(f"{final}: is not an earlier {' or '.join(kinds)} output ({what}); --overwrite "
+                    f"replaces only an earlier {' or '.join(kinds)} output or an empty folder, "
+                    f"never anything else (choose another --out, or move it away)")
+
+
+@contextlib.contextmanager
+def atomic_dir(final: str | Path, overwrite: bool = False,
+               exists: Callable[[Path], Exception] | None = None,
+               kinds: str | Iterable[str] | None = None) -> Iterator[Path]:
+    """Yield a temporary folder beside `final`; rename it to `final` when the block succeeds.
+
+    On any exception the temporary folder is removed and `final` is untouched. What may be
+    replaced is `check_replaceable`'s rule (`exists(final)`, default FileExistsError, when
+    `final` exists and not `overwrite`; never a file; with `kinds`, only an earlier output of
+    those kinds), checked both before the block and at the rename: a folder that appeared
+    meanwhile is never replaced. A replaced `final` is kept (as .NAME.old-*) until the new
+    one is in place; a replaced symbolic link is unlinked, never followed.
+    """
+    final = Path(final)
+    check_replaceable(final, overwrite, kinds, exists)
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = final.with_name(f".{final.name}.tmp-{uuid.uuid4().hex[:8]}")
     tmp.mkdir()
     try:
         yield tmp
+        check_replaceable(final, overwrite, kinds, exists)
+        if not os.path.lexists(final):
+            os.rename(tmp, final)
+            return
+        trash = final.with_name(f".{final.name}.old-{uuid.uuid4().hex[:8]}")
+        os.rename(final, trash)
+        try:
+            os.rename(tmp, final)
+        except BaseException:
+            os.rename(trash, final)      # the old one back: never neither
+            raise
+        _remove(trash)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    if final.exists() and not overwrite:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise refuse(final)
-    if final.exists():
-        trash = final.with_name(f".{final.name}.old-{uuid.uuid4().hex[:8]}")
-        os.replace(final, trash)
-        os.replace(tmp, final)
-        shutil.rmtree(trash, ignore_errors=True)
-    else:
-        os.replace(tmp, final)

@@ -12,13 +12,12 @@ import contextlib
 import fcntl
 import os
 import re
-import shutil
 import time
 import uuid
 from pathlib import Path
 from typing import Iterator
 
-from pipeline.atomic import stale_temporaries
+from pipeline.atomic import tidy_temporaries
 from pipeline.errors import UserError
 
 
@@ -57,9 +56,11 @@ def check_name(option: str, name: str) -> str:
 @contextlib.contextmanager
 def output_lock(final: str | Path) -> Iterator[None]:
     """Hold an exclusive lock on the output `final` for the whole run: a second writer of the
-    same name fails at once (exit 2, naming the process that holds it). With the lock held, the
-    temporary folders an interrupted writer of `final` left behind are removed: no live writer
-    can own them. The lock is a file `.NAME.lock` beside `final`, removed on release."""
+    same name fails at once (exit 2, naming the process that holds it). With the lock held, what
+    an interrupted writer of `final` left behind is put right (pipeline.atomic.tidy_temporaries:
+    a replaced folder whose successor never got into place is renamed back, temporaries go):
+    no live writer can own them. Take it before touching anything of `final`'s. The lock is a
+    file `.NAME.lock` beside `final`, removed on release."""
     final = Path(final)
     lock_path = final.parent / f".{final.name}.lock"
     handle = _acquire(lock_path, final)
@@ -68,8 +69,7 @@ def output_lock(final: str | Path) -> Iterator[None]:
         handle.truncate()
         handle.write(f"pid {os.getpid()} since {time.strftime('%Y-%m-%d %H:%M:%S')}\n")
         handle.flush()
-        for stale in stale_temporaries(final):
-            shutil.rmtree(stale, ignore_errors=True)
+        tidy_temporaries(final)
         yield
     finally:
         lock_path.unlink(missing_ok=True)   # while still held: a later writer makes a new one

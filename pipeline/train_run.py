@@ -31,6 +31,7 @@ import polars as pl
 import torch
 
 from pipeline.atomic import atomic_dir
+from pipeline.bridge.couplings import TrainingPairs
 from pipeline.bridge.policy import Policy, PolicyConfig
 from pipeline.checkpoint import CheckpointError, load_train_state, save_run, save_train_state
 from pipeline.data.windows import WindowDataset, WindowSpec
@@ -167,6 +168,8 @@ def execute(plan: Plan, progress: Progress | None = None) -> TrainOutcome:
     obs_all = torch.from_numpy(data.obs).to(device)        # (N, O) normalised
     act_all = torch.from_numpy(data.action).to(device)     # (N, A) normalised
     order = BatchOrder(len(data), tcfg.batch_size, cfg.seed)
+    # which source draw each window is paired with (pipeline/bridge/couplings.py)
+    pairs = TrainingPairs(cfg.coupling, source, rows, obs_all, act_all, spec.obs_horizon)
     micro = tcfg.batch_size // (dist.world * tcfg.grad_accum)
     gens = [torch.Generator(device=device) for _ in range(tcfg.grad_accum)]
 
@@ -180,7 +183,7 @@ def execute(plan: Plan, progress: Progress | None = None) -> TrainOutcome:
             a1 = act_all[r]                                # (b, H, A)
             gen = gens[a].manual_seed(seed_for(cfg.seed, 1, step, shard))
             with torch.no_grad():
-                a0 = source.sample(obs, gen) if source is not None else None
+                a0 = pairs(take, obs, a1, gen)
             yield a1, obs.reshape(micro, -1), a0, gen
 
     if progress is not None:
@@ -237,13 +240,13 @@ def _write_run(plan: Plan, policy: Policy, trainer: Trainer, history: list[dict]
     run_config = {
         "window": asdict(plan.spec), "obs_dim": meta["obs_dim"], "action_dim": meta["action_dim"],
         "task": meta.get("task"), "env_id": meta.get("env_id"), "dataset": folder.name,
-        "dataset_path": str(folder.resolve()), "source": plan.source_ref,
+        "dataset_path": str(folder.resolve()), "source": plan.source_ref, "coupling": plan.cfg.coupling,
         "cond": "pointnet" if is_grasp(meta) else "obs_window_flat",
         "train": plan.train_cfg.to_dict(), "ema": trainer.ema.schedule if trainer.ema else None,
         "run": plan.identity,
     }
     losses = {k: v for k, v in history[-1].items() if k == "loss" or k.startswith("loss_")}
-    with atomic_dir(plan.final, overwrite=plan.cfg.overwrite, exists=_exists) as tmp:
+    with atomic_dir(plan.final, overwrite=plan.cfg.overwrite, exists=_exists, kinds="train") as tmp:
         save_run(tmp, policy, trainer.ema_net, plan.data.normalizer, run_config)
         _history_frame(history).write_parquet(tmp / "train.parquet")
         write_json(tmp / "manifest.json", make_manifest("train", plan.identity, inputs=plan.inputs,

@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import contextlib
 from pathlib import Path
-from typing import Iterator
+from typing import Iterable, Iterator
 
 from pipeline.atomic import atomic_dir as _atomic_dir
+from pipeline.atomic import check_replaceable
 from pipeline.errors import UserError
 
 
@@ -20,13 +21,24 @@ class StageError(UserError):
     the CLI prints it and exits with code 2, without a traceback)."""
 
 
+def _exists(p: Path) -> StageError:
+    return StageError(f"{p}: already exists (pass --overwrite to replace it)")
+
+
+def check_out(final: str | Path, overwrite: bool, kinds: str | Iterable[str] | None = None) -> None:
+    """Fail before any work when `final` may not be written: it exists and not `overwrite`,
+    or it is not an earlier output of `kinds` (pipeline.atomic.check_replaceable)."""
+    check_replaceable(final, overwrite, kinds, _exists)
+
+
 @contextlib.contextmanager
-def atomic_dir(final: str | Path, overwrite: bool = False) -> Iterator[Path]:
+def atomic_dir(final: str | Path, overwrite: bool = False,
+               kinds: str | Iterable[str] | None = None) -> Iterator[Path]:
     """Yield a temporary folder beside `final`; rename it to `final` when the block succeeds.
 
-    On any exception the temporary folder is removed and `final` is untouched.
+    On any exception the temporary folder is removed and `final` is untouched. With
+    `kinds`, --overwrite replaces only an earlier output of those stages (its manifest.json)
+    or an empty folder; a file, a dataset or a user's folder is never replaced.
     """
-    def exists(p: Path) -> StageError:
-        return StageError(f"{p}: already exists (pass --overwrite to replace it)")
-    with _atomic_dir(final, overwrite, exists) as tmp:
+    with _atomic_dir(final, overwrite, _exists, kinds) as tmp:
         yield tmp

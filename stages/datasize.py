@@ -21,9 +21,9 @@ from typing import Callable
 from pipeline.analysis.datasize_report import COLUMNS, PAPER_DOOR_K80, plot, report
 from pipeline.manifest import make_manifest, manifest_is_current, write_json
 from pipeline.settings import DATA_SIZES
-from pipeline.store import runs_dir
+from pipeline.store import output_lock, runs_dir
 from stages import demo as demo_stage
-from stages.common import StageError, atomic_dir
+from stages.common import StageError, atomic_dir, check_out
 
 # the figure's lines, as Model.key (their (method, source kind) columns: datasize_report.COLUMNS)
 MODELS = ("bridger-power-cvae", "bridger-power-heuristic", "residual-cvae", "ddim")
@@ -66,8 +66,14 @@ def run(cfg: DataSizeConfig, log: Log | None = None, start=None) -> Path:
         raise StageError(f"--sizes: {bad[0] if bad else 'none given'}; expected some of {', '.join(DATA_SIZES)}")
     if cfg.steps < 1:
         raise StageError(f"--steps {cfg.steps}: must be at least 1")
-    t0 = time.perf_counter()
     out = out_folder(cfg)
+    with output_lock(out):              # one datasize run per report folder, for the whole run
+        check_out(out, True, "datasize")
+        return _run(cfg, out, log, start)
+
+
+def _run(cfg: DataSizeConfig, out: Path, log: Log, start) -> Path:
+    t0 = time.perf_counter()
     stats, folders = {}, {}
     for size in cfg.sizes:
         log(f"== data size {size}: {DATA_SIZES[size]} windows")
@@ -93,7 +99,7 @@ def run(cfg: DataSizeConfig, log: Log | None = None, start=None) -> Path:
                          "successes": None if c is None else c["successes"],
                          "episodes": None if c is None else c["episodes"],
                          "paper_mean": paper[0] if paper else None, "paper_std": paper[1] if paper else None})
-    with atomic_dir(out, overwrite=True) as tmp:
+    with atomic_dir(out, overwrite=True, kinds="datasize") as tmp:
         write_json(tmp / "datasize.json", {"K": cfg.steps, "rows": rows, "runs": {s: str(f) for s, f in folders.items()}})
         plot(rows, cfg.sizes, cfg.steps, tmp / "datasize.png")
         (tmp / "report.md").write_text(report(rows, cfg.sizes, cfg.steps, cfg.budget, folders))

@@ -35,14 +35,14 @@ from pipeline.manifest import make_manifest, manifest_is_current, write_json
 from pipeline.settings import (BARE_SOURCES, BUDGETS, EXPERT_TASKS, HEURISTIC_TASKS, SETTING_TASK, SETTINGS, TASK,
                                Budget, Model,
                                data_windows, is_heuristic, select_models, slug, source_ref)
-from pipeline.store import runs_dir
+from pipeline.store import output_lock, runs_dir
 from pipeline.store import device as resolve_device
 from pipeline.store import threads as torch_threads
 from stages import evaluate as evaluate_stage
 from stages import fit_source as fit_stage
 from stages import report as report_stage
 from stages import train as train_stage
-from stages.common import StageError, atomic_dir
+from stages.common import StageError, atomic_dir, check_out
 from stages import jobs
 from stages.demo_data import expert_policy, make_data
 from pipeline.parallel import EXECUTORS, Job, default_workers, run_jobs
@@ -183,8 +183,20 @@ def train_config(m: Model, dataset: str, cvae_run: str, name: str, b: Budget, cf
 
 
 # ---- the run -------------------------------------------------------------------------------------
+KIND = "demo"     # the out folder replaces only an earlier demo's (its manifest.json's stage)
+
+
 def run(cfg: DemoConfig, log: Log | None = None, start: Start | None = None) -> DemoResult:
-    """Run the demo; `log(line)` after each stage, `start(description, total)` for progress."""
+    """Run the demo; `log(line)` after each stage, `start(description, total)` for progress.
+    The out folder's lock is held for the whole run: a second demo on the same out folder
+    fails at once instead of collecting into, and reading, the same datasets and runs."""
+    out = out_folder(cfg)
+    with output_lock(out):
+        check_out(out, True, KIND)      # before any work: never onto a dataset or a user's folder
+        return _run(cfg, log, start)
+
+
+def _run(cfg: DemoConfig, log: Log | None, start: Start | None) -> DemoResult:
     t0 = time.perf_counter()
     log = log or (lambda _line: None)
     start = start or _quiet_start
@@ -292,7 +304,7 @@ def run(cfg: DemoConfig, log: Log | None = None, start: Start | None = None) -> 
         result.wall_s = time.perf_counter() - t0
         return result
     skipped["report"] = False
-    with atomic_dir(out, overwrite=True) as tmp:
+    with atomic_dir(out, overwrite=True, kinds=KIND) as tmp:
         report_stage.run(report_stage.ReportConfig(inputs=tuple(str(f) for f in evals), out=str(tmp / "report")))
         df, _ = load_evaluations(evals)
         stats = demo_report.cell_stats(df)

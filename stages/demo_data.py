@@ -14,7 +14,7 @@ from typing import Callable
 
 from pipeline.manifest import make_manifest, manifest_is_current, write_json
 from pipeline.settings import COLLECT_SEED, EXPERT_FILES, TASK, Budget
-from pipeline.store import datasets_dir
+from pipeline.store import datasets_dir, output_lock
 from stages import ingest as ingest_stage
 from stages.common import StageError, atomic_dir
 
@@ -37,33 +37,34 @@ def collect_scripted(name: str, b: Budget, overwrite: bool, log: Log, start: Sta
     config = {"task": TASK, "expert": "scripted-door", "demos": b.demos, "first_seed": COLLECT_SEED,
               "max_tries": b.max_tries_factor * b.demos, "action_noise": 0.0, "record": "successful episodes"}
     inputs = {Path(f).name: REPO / f for f in EXPERT_FILES}
-    if not overwrite and manifest_is_current(final, "collect-scripted", config, inputs):
-        log(f"collect: {final} is current, skipped")
-        return final, True
-    t0 = time.perf_counter()
-    task = get_task(TASK)
-    kept, tried = collect_successful(task, ScriptedDoorExpert(seed=0).policy(), b.demos, COLLECT_SEED,
-                                     config["max_tries"], start("collecting demos", b.demos))
-    if len(kept) < b.demos:
-        raise StageError(f"collect: the scripted expert opened the door in only {len(kept)} of {tried} "
-                         f"episodes; {b.demos} demonstrations were asked for")
-    steps = Steps.from_episodes(kept, task.fps, where=f"scripted expert on {task.env_id}")
-    prov = {"source": "rollout", "policy": "scripted-door (pipeline/sources/scripted.py)", "task": TASK,
-            "env_id": task.env_id, "first_seed": COLLECT_SEED, "episodes_tried": tried,
-            "episodes_kept": len(kept), "kept": "successful episodes only", "action_noise": 0.0,
-            "license": "generated here by the project's scripted expert"}
-    obs_names, action_names = dimension_names(TASK)
-    meta = build_meta(steps, name, task.fps, prov, env_id=task.env_id, task=TASK, success_labels=True,
-                      obs_names=list(obs_names), action_names=list(action_names))
-    with atomic_dir(final, overwrite=True) as tmp:
-        write_dataset(tmp, steps, meta)
-        write_json(tmp / "manifest.json", make_manifest(
-            "collect-scripted", config, inputs=inputs, wall_s=time.perf_counter() - t0,
-            figures={"episodes_tried": tried, "episodes_kept": len(kept), "expert_success": len(kept) / tried,
-                     "num_steps": len(steps)}))
-    log(f"collect: {len(kept)} successful of {tried} expert episodes -> {final} "
-        f"({time.perf_counter() - t0:.0f} s)")
-    return final, False
+    with output_lock(final):    # one collector of this dataset, from the check to the rename
+        if not overwrite and manifest_is_current(final, "collect-scripted", config, inputs):
+            log(f"collect: {final} is current, skipped")
+            return final, True
+        t0 = time.perf_counter()
+        task = get_task(TASK)
+        kept, tried = collect_successful(task, ScriptedDoorExpert(seed=0).policy(), b.demos, COLLECT_SEED,
+                                         config["max_tries"], start("collecting demos", b.demos))
+        if len(kept) < b.demos:
+            raise StageError(f"collect: the scripted expert opened the door in only {len(kept)} of {tried} "
+                             f"episodes; {b.demos} demonstrations were asked for")
+        steps = Steps.from_episodes(kept, task.fps, where=f"scripted expert on {task.env_id}")
+        prov = {"source": "rollout", "policy": "scripted-door (pipeline/sources/scripted.py)", "task": TASK,
+                "env_id": task.env_id, "first_seed": COLLECT_SEED, "episodes_tried": tried,
+                "episodes_kept": len(kept), "kept": "successful episodes only", "action_noise": 0.0,
+                "license": "generated here by the project's scripted expert"}
+        obs_names, action_names = dimension_names(TASK)
+        meta = build_meta(steps, name, task.fps, prov, env_id=task.env_id, task=TASK, success_labels=True,
+                          obs_names=list(obs_names), action_names=list(action_names))
+        with atomic_dir(final, overwrite=True, kinds="collect-scripted") as tmp:
+            write_dataset(tmp, steps, meta)
+            write_json(tmp / "manifest.json", make_manifest(
+                "collect-scripted", config, inputs=inputs, wall_s=time.perf_counter() - t0,
+                figures={"episodes_tried": tried, "episodes_kept": len(kept), "expert_success": len(kept) / tried,
+                         "num_steps": len(steps)}))
+        log(f"collect: {len(kept)} successful of {tried} expert episodes -> {final} "
+            f"({time.perf_counter() - t0:.0f} s)")
+        return final, False
 
 
 def ingest_human(name: str, demos: str | None, overwrite: bool, log: Log, start: Start) -> tuple[Path, bool]:

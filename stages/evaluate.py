@@ -364,7 +364,7 @@ def _run(cfg: EvalConfig, device: torch.device, progress, t_start: float) -> Pat
         if progress is not None:
             progress(res, counts["done"], total, counts["succ"])
 
-    with output_lock(final), atomic_dir(final, overwrite=cfg.overwrite) as tmp:
+    with output_lock(final), atomic_dir(final, overwrite=cfg.overwrite, kinds="evaluate") as tmp:
         try:
             rrd, n_rrd = tmp / "rollouts.rrd" if cfg.rerun else None, min(cfg.rerun_episodes, cfg.episodes)
             if cfg.env_workers > 1:

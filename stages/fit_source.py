@@ -26,8 +26,8 @@ from pipeline.envs.registry import TASKS
 from pipeline.grasp.model import GRASP_WINDOW, grasp_windows, is_grasp
 from pipeline.nets import count_params
 from pipeline.sources.cvae import CvaeTrainConfig, fit_cvae, reconstruction_error, resolve_device, save_cvae
-from stages.common import StageError, atomic_dir
-from pipeline.store import find_dataset, runs_dir
+from stages.common import StageError, atomic_dir, check_out
+from pipeline.store import find_dataset, output_lock, runs_dir
 from pipeline.manifest import make_manifest, manifest_is_current, write_json
 
 STAGE = "fit-source"
@@ -133,9 +133,18 @@ def run(cfg: FitSourceConfig, progress: Callable[[int, dict], None] | None = Non
     inputs = {"steps": dataset / TABLE_FILE, "meta": dataset / META_FILE}
     if final.exists() and not cfg.overwrite and manifest_is_current(final, STAGE, config, inputs):
         return FitSourceResult(final, True, _old_figures(final))
-    if final.exists() and not cfg.overwrite:
-        raise StageError(f"{final}: already exists with another config or dataset "
-                         f"(pass --overwrite to replace it)")
+    with output_lock(final):     # one writer of `final`, from the first check to the rename
+        if final.exists() and not cfg.overwrite and manifest_is_current(final, STAGE, config, inputs):
+            return FitSourceResult(final, True, _old_figures(final))     # another writer just made it
+        if final.exists() and final.is_dir() and not cfg.overwrite:
+            raise StageError(f"{final}: already exists with another config or dataset "
+                             f"(pass --overwrite to replace it)")
+        check_out(final, cfg.overwrite, STAGE)
+        return _fit(cfg, dataset, meta, final, config, inputs, progress)
+
+
+def _fit(cfg: FitSourceConfig, dataset: Path, meta: dict, final: Path, config: dict, inputs: dict,
+         progress: Callable[[int, dict], None] | None) -> FitSourceResult:
     spec = WindowSpec(config["obs_horizon"], config["pred_horizon"], config["action_horizon"])
     t0 = time.perf_counter()
     grasp = {"points": meta["obs_dim"] // 3} if is_grasp(meta) else {}  # PointNet-conditioned CVAE
@@ -155,13 +164,12 @@ def run(cfg: FitSourceConfig, progress: Callable[[int, dict], None] | None = Non
                "sample_recon_min8": reconstruction_error(
                    model, data, generator=torch.Generator(device=device).manual_seed(cfg.seed)),
                "device": str(device)}
-    with atomic_dir(final, overwrite=cfg.overwrite) as tmp:
+    with atomic_dir(final, overwrite=cfg.overwrite, kinds=STAGE) as tmp:
         save_cvae(tmp, model, data.normalizer, {
             "task": meta.get("task"), "env_id": meta.get("env_id"), "dataset": meta.get("name"),
             "window": asdict(spec), "train": asdict(train), "history": model.history})
         figures["wall_s"] = time.perf_counter() - t0
         manifest = make_manifest(STAGE, config, inputs=inputs, figures=figures, wall_s=figures["wall_s"])
-        manifest["outputs"] = ["cvae.safetensors", "config.json", "normalizer.json"]
         write_json(tmp / "manifest.json", manifest)
     return FitSourceResult(final, False, figures)
 

@@ -19,8 +19,8 @@ from pipeline.data.steps import DataError
 from pipeline.grasp.acronym import AcronymError
 from pipeline.grasp.decompose import DecompositionError
 from pipeline.grasp.procedural import CATEGORIES, ProceduralError
-from stages.common import StageError, atomic_dir
-from pipeline.store import datasets_dir
+from stages.common import StageError, atomic_dir, check_out
+from pipeline.store import datasets_dir, output_lock
 from pipeline.manifest import make_manifest, write_json
 
 KINDS = ("procedural", "acronym")
@@ -76,19 +76,26 @@ def _check(cfg: GraspDataConfig) -> None:
             raise StageError(f"--meshes {cfg.meshes}: not a folder (the ACRONYM root holding meshes/)")
 
 
+KIND = "grasp-data"   # --overwrite replaces only an earlier grasp dataset (its manifest.json's stage)
+
+
 def run(cfg: GraspDataConfig, progress: Callable[[str, int | None], Callable[[int], None]] | None = None
         ) -> Path:
     """Build the grasp dataset; return its folder."""
-    from pipeline.grasp import dataset as gd
-
     _check(cfg)
     final = output_folder(cfg.out)
-    if final.exists() and not cfg.overwrite:
-        raise StageError(f"{final}: already exists (pass --overwrite to replace it)")
+    with output_lock(final):            # one writer of `final`, from the first check to the rename
+        check_out(final, cfg.overwrite, KIND)
+        return _build(cfg, final, progress)
+
+
+def _build(cfg: GraspDataConfig, final: Path, progress) -> Path:
+    from pipeline.grasp import dataset as gd
+
     t0 = time.perf_counter()
     inputs = {}
     try:
-        with atomic_dir(final, overwrite=cfg.overwrite) as tmp:
+        with atomic_dir(final, overwrite=cfg.overwrite, kinds=KIND) as tmp:
             if cfg.kind == "procedural":
                 meta = gd.write_procedural_dataset(
                     tmp, name=final.name, num_objects=cfg.objects, grasps_per_object=cfg.grasps,

@@ -15,15 +15,17 @@ from pathlib import Path
 from pipeline.analysis import grasp_tables
 from pipeline.analysis.tables import cells, load, markdown, plot
 from pipeline.manifest import make_manifest, write_json
-from pipeline.store import runs_dir
+from pipeline.store import output_lock, runs_dir
 from stages.common import StageError, atomic_dir
+
+KIND = "report"   # --overwrite replaces only an earlier report (its manifest.json's stage)
 
 
 @dataclass
 class ReportConfig:
     inputs: tuple[str, ...]
     out: str | None = None                        # default: $BRIDGER_RUNS/report
-    overwrite: bool = True
+    overwrite: bool = False                       # replace an earlier report at out (never anything else)
 
 
 def _eval_folder(name: str) -> Path:
@@ -49,7 +51,7 @@ def run(cfg: ReportConfig) -> Path:
     df, summaries = load(folders)
     c = cells(df)
     out = Path(cfg.out) if cfg.out else runs_dir() / "report"
-    with atomic_dir(out, overwrite=cfg.overwrite) as tmp:
+    with output_lock(out), atomic_dir(out, overwrite=cfg.overwrite, kinds=KIND) as tmp:
         (tmp / "table.md").write_text(markdown(df, c))
         plot(df, c, tmp / "success_vs_steps.png")
         inputs = {f"eval{i}": Path(s["folder"]) / "episodes.parquet" for i, s in enumerate(summaries)}
@@ -65,7 +67,7 @@ def _grasp_report(cfg: ReportConfig, folders: list[Path], t0: float) -> Path:
     df = grasp_tables.load(folders)
     c = grasp_tables.cells(df)
     out = Path(cfg.out) if cfg.out else runs_dir() / "report"
-    with atomic_dir(out, overwrite=cfg.overwrite) as tmp:
+    with output_lock(out), atomic_dir(out, overwrite=cfg.overwrite, kinds=KIND) as tmp:
         (tmp / "table.md").write_text(grasp_tables.markdown(c))
         grasp_tables.plot(c, tmp / "grasp_vs_steps.png")
         write_json(tmp / "cells.json", c.sort(["split", "method", "source_kind", "interpolant", "steps"]).to_dicts())

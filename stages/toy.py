@@ -48,7 +48,8 @@ from pipeline.metrics import emd
 from pipeline.toy import SOURCES, TARGETS, sample_target
 from pipeline.toy_study import (DDIM_MAX_STEPS, SCHEMA, ModelResult, derive_seed, entity_path, model_specs, nearest,
                                 seeded_generator, summarize, target_entity_path, train_and_evaluate, write_figures)
-from stages.common import StageError, atomic_dir
+from pipeline.store import output_lock
+from stages.common import StageError, atomic_dir, check_out
 
 STAGE = "toy"
 PRESETS = {
@@ -80,8 +81,8 @@ class ToyConfig:
     sampler: str = PolicyConfig.sampler
     velocity: str = PolicyConfig.velocity
     score: bool | None = None    # train BRIDGeR's score head (None: policy.default_score)
-    fig_steps: int = 10          # K of the runs drawn in Figs. 3, 5, 6 (nearest K in `steps`)
     coupling: str = "independent"  # BRIDGeR's training pairs: independent | ot (pipeline/bridge/couplings.py)
+    fig_steps: int = 10          # K of the runs drawn in Figs. 3, 5, 6 (nearest K in `steps`)
     hidden: int = 128
     depth: int = 3
     batch_size: int = 256
@@ -107,10 +108,10 @@ class ToyConfig:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
 
 
-def _bad(option: str, value, accepted: str) -> StageError:
 TOY_COUPLINGS = ("independent", "ot")   # posterior needs a CVAE source: not in the 2D study
 
 
+def _bad(option: str, value, accepted: str) -> StageError:
     return StageError(f"{option}: {value!r} is not valid; accepted: {accepted}")
 
 
@@ -132,9 +133,9 @@ def validate(cfg: ToyConfig) -> list[str]:
         _distinct(option, values, allowed.__contains__, ", ".join(allowed))
     if cfg.sampler not in SAMPLERS:
         raise _bad("--sampler", cfg.sampler, ", ".join(SAMPLERS))
-    if cfg.velocity not in VELOCITIES or (cfg.velocity == "standard" and cfg.sampler == "jump"):
     if cfg.coupling not in TOY_COUPLINGS:
         raise _bad("--coupling", cfg.coupling, ", ".join(TOY_COUPLINGS))
+    if cfg.velocity not in VELOCITIES or (cfg.velocity == "standard" and cfg.sampler == "jump"):
         raise _bad("--velocity", cfg.velocity, ", ".join(v for v in VELOCITIES
                                                          if v != "standard" or cfg.sampler != "jump"))
     _distinct("--gamma-scales", cfg.gamma_scales,
@@ -167,12 +168,18 @@ def run(cfg: ToyConfig) -> Path:
     notes = validate(cfg)
     out = Path(cfg.out)
     config = cfg.resolved()
-    if out.exists() and not cfg.overwrite and manifest_is_current(out, STAGE, config):
-        CONSOLE.print(f"[green]{out}: up to date[/] (same config; pass --overwrite to rerun)")
-        return out
+    with output_lock(out):              # one writer of `out`, from the first check to the rename
+        if out.exists() and not cfg.overwrite and manifest_is_current(out, STAGE, config):
+            CONSOLE.print(f"[green]{out}: up to date[/] (same config; pass --overwrite to rerun)")
+            return out
+        check_out(out, cfg.overwrite, STAGE)
+        return _run(cfg, out, config, notes)
+
+
+def _run(cfg: ToyConfig, out: Path, config: dict, notes: list[str]) -> Path:
     t_start = time.perf_counter()
     threads = torch.get_num_threads()
-    with atomic_dir(out, cfg.overwrite) as tmp:
+    with atomic_dir(out, cfg.overwrite, kinds=STAGE) as tmp:
         torch.set_num_threads(cfg.threads)
         try:
             results, references, floors, rrd_info = _run_models(cfg, tmp)
@@ -194,7 +201,6 @@ def run(cfg: ToyConfig) -> Path:
         headline["train_s"] = sum(r.train_s for r in results)
         headline["models"] = len(results)
         manifest = make_manifest(STAGE, config, figures=headline, wall_s=wall)
-        manifest["outputs"] = ["metrics.parquet", "summary.md", "toy.rrd", *figures]
         manifest["notes"] = notes
         manifest["rrd"] = rrd_info
         manifest["execution"] = {"workers": n_workers(cfg, len(results)), "threads": cfg.threads}
@@ -208,7 +214,11 @@ def n_workers(cfg: ToyConfig, n_models: int) -> int:
     return max(1, min(w, n_models))
 
 
-def _init_worker(threads: int) -> None:
+def _init_worker(threads: int, parent: int | None = None) -> None:
+    if parent is not None:       # a kill -9 of the study ends its workers too
+        from pipeline.parallel import die_with_parent  # noqa: PLC0415
+
+        die_with_parent(parent)
     torch.set_num_threads(threads)
 
 
@@ -269,7 +279,7 @@ def _run_models(cfg: ToyConfig, tmp: Path):
                 jobs = [(cfg, spec, references[(spec.target, spec.seed)]) for spec in specs]
                 ctx = multiprocessing.get_context("spawn")
                 with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
-                                         initargs=(cfg.threads,)) as pool:
+                                         initargs=(cfg.threads, os.getpid())) as pool:
                     # map returns in submission order, so the recording's order does not
                     # depend on which worker finishes first
                     for res in pool.map(_evaluate_job, jobs):

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import torch
 
+from pipeline.bridge.couplings import COUPLINGS, has_posterior
 from pipeline.bridge.ddim import PREDICTIONS, DDIMConfig
 from pipeline.bridge.losses import VELOCITIES
 from pipeline.bridge.policy import POLICY_METHODS, SAMPLERS, PolicyConfig
@@ -37,11 +38,12 @@ from pipeline.store import check_name, check_writable, find_dataset, output_lock
 from pipeline.store import device as resolve_device
 from pipeline.train_run import Dist, Plan, Progress, TrainOutcome, dist_from_env, execute, resume_state
 from pipeline.training import TrainConfig
-from stages.common import StageError
+from stages.common import StageError, check_out
 
 NETS = ("unet", "mlp", "pointnet")  # pointnet: grasp datasets (PointNet encoder + MLP)
 # options that change how a run is carried out, not what it computes
 RUNTIME_FIELDS = ("device", "threads", "checkpoint_every", "resume", "overwrite")
+KIND = "train"   # --overwrite replaces only an earlier training run (its manifest.json's stage)
 
 
 @dataclass
@@ -59,6 +61,7 @@ class TrainRunConfig:
     sampler: str = PolicyConfig.sampler
     score: bool | None = None                     # bridger: train the score head (None: policy.default_score)
     times: str = PolicyConfig.times               # bridger: training times, uniform | beta
+    coupling: str = "independent"                 # bridger: training pairs, independent | ot | posterior
     prediction: str = DDIMConfig().prediction     # ddim: epsilon | sample | v
     net: str = "unet"
     down_dims: tuple[int, ...] = (256, 512, 1024)
@@ -92,6 +95,8 @@ class TrainRunConfig:
             d.pop(k)
         d["down_dims"] = list(d["down_dims"])
         unused = ("hidden", "depth") if self.net == "unet" else ("down_dims",)
+        if d["coupling"] == "independent":
+            d.pop("coupling")       # as every run trained before couplings existed: still current
         return {**d, **dict.fromkeys(unused)}
 
 
@@ -188,6 +193,7 @@ def _source(cfg: TrainRunConfig, meta: dict, spec: WindowSpec, data: WindowDatas
     if cfg.method == "ddim":
         if ref != "gaussian":
             raise StageError(f"--source {ref}: --method ddim starts from N(0, I) noise and takes no source")
+        _check_coupling(cfg, ref, None)
         return ref, None
     ctx = SourceContext(task=meta.get("task"), obs_dim=meta["obs_dim"], action_dim=meta["action_dim"],
                         obs_horizon=spec.obs_horizon, pred_horizon=spec.pred_horizon,
@@ -207,7 +213,20 @@ def _source(cfg: TrainRunConfig, meta: dict, spec: WindowSpec, data: WindowDatas
     if tuple(out.shape) != want:
         raise StageError(f"--source {ref}: gives action chunks of shape {tuple(out.shape)[1:]}; "
                          f"this dataset and --pred-horizon need {want[1:]}")
+    _check_coupling(cfg, ref, source)
     return ref, source
+
+
+def _check_coupling(cfg: TrainRunConfig, ref: str, source) -> None:
+    _choice("--coupling", cfg.coupling, COUPLINGS)
+    if cfg.coupling == "independent":
+        return
+    if cfg.method != "bridger":
+        raise StageError(f"--coupling {cfg.coupling}: pairs BRIDGeR's source draws with the demonstrations; "
+                         f"--method {cfg.method} trains with the independent one")
+    if cfg.coupling == "posterior" and not has_posterior(source):
+        raise StageError(f"--coupling posterior: --source {ref} has no encoder q(z | a1, obs); it needs a CVAE "
+                         f"source (cvae:RUN, optionally +noise/+blend)")
 
 
 def is_current(tcfg: TrainRunConfig) -> bool:
@@ -273,8 +292,20 @@ def train_and_save(cfg: TrainRunConfig, progress: Progress | None = None) -> Tra
     name = check_name("--out", cfg.out or default_name(cfg, folder.name))
     final, partial = runs_dir() / name, runs_dir() / f".{name}.partial"
     check_writable(runs_dir())
-    if final.exists() and not (cfg.overwrite or cfg.resume):
-        raise StageError(f"{final}: already exists (pass --overwrite to replace it)")
+    with contextlib.ExitStack() as held:
+        if dist.main:       # the lock before anything of this run's is looked at or removed
+            held.enter_context(output_lock(final))
+        return _train_locked(cfg, dist, device, folder, meta, pcfg, tcfg, spec, net_kwargs, final, partial,
+                             progress)
+
+
+def _train_locked(cfg: TrainRunConfig, dist: Dist, device: torch.device, folder: Path, meta: dict,
+                  pcfg: PolicyConfig, tcfg: TrainConfig, spec: WindowSpec, net_kwargs: dict, final: Path,
+                  partial: Path, progress: Progress | None) -> TrainOutcome:
+    """train_and_save once rank 0 holds the output lock of `final`."""
+    if cfg.overwrite or not (cfg.resume and final.is_dir()):
+        # without --overwrite: nothing may be there; with it: only an earlier training run
+        check_out(final, cfg.overwrite, KIND)
     data = _load_data(folder, meta, cfg, spec)
     ref, source = _source(cfg, meta, spec, data, device)
     inputs, identity = _inputs_and_identity(cfg, folder, ref, source)
@@ -298,8 +329,7 @@ def train_and_save(cfg: TrainRunConfig, progress: Progress | None = None) -> Tra
     plan = Plan(cfg, dist, device, folder, meta, pcfg, tcfg, spec, net_kwargs, data, ref, source, inputs,
                 identity, final, partial, state)
     try:
-        with output_lock(final) if dist.main else contextlib.nullcontext():
-            return execute(plan, progress)
+        return execute(plan, progress)
     finally:
         if own_group:
             torch.distributed.destroy_process_group()

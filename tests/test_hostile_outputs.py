@@ -1,0 +1,201 @@
+"""Outputs, overwrites and locks under hostile or careless use (issue 20): a command writes only
+its own kind of output, takes its output's lock before touching anything, keeps the old data
+until the new is in place, and a bad target is one line naming the file, exit 2, with
+everything that was there before byte-identical."""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+
+from pipeline.store import output_lock
+from tests.cli import invoke
+from tests.test_train import MLP, SHORT, write_tiny_dataset
+
+TRAIN = [*MLP, *SHORT, "--steps", "2", "--batch-size", "8"]
+
+
+def snapshot(root: Path) -> dict:
+    """Every path under `root` (itself included) with its bytes, or its link target."""
+    out = {}
+    for p in [root, *sorted(root.rglob("*"))] if root.exists() or root.is_symlink() else []:
+        rel = str(p.relative_to(root))
+        out[rel] = (("link", os.readlink(p)) if p.is_symlink() else ("dir",) if p.is_dir()
+                    else ("file", p.read_bytes()))
+    return out
+
+
+def _fails(result, *says: str) -> None:
+    text = " ".join(result.output.split())
+    assert result.exit_code == 2, result.output
+    assert "Traceback" not in result.output, result.output
+    for s in says:
+        assert s in text, result.output
+
+
+def _user_folder(root: Path) -> Path:
+    folder = root / "mine"
+    folder.mkdir()
+    (folder / "notes.txt").write_text("my notes\n")
+    return folder
+
+
+def _fake_eval(runs: Path, name: str = "ev") -> Path:
+    from tests.test_evaluate import _fake_eval as fake
+    return fake(runs, name, "bridger", "gaussian", "power3", (5,), [(0.5, 0.5, 0.5)])
+
+
+# ---- 1. only an earlier output of the same kind may be replaced --------------------------------
+
+@pytest.mark.parametrize("flag", [[], ["--overwrite"]])
+@pytest.mark.parametrize("what", ["dataset", "user-folder", "file"])
+def test_report_never_replaces_what_is_not_a_report(workdirs, what, flag):
+    ds, runs = workdirs
+    ev = _fake_eval(runs)
+    target = {"dataset": lambda: write_tiny_dataset(ds), "user-folder": lambda: _user_folder(runs),
+              "file": lambda: (runs / "afile").write_text("x") and runs / "afile"}[what]()
+    target = Path(target) if what != "file" else runs / "afile"
+    before, around = snapshot(target), sorted(p.name for p in target.parent.iterdir())
+    _fails(invoke("report", ev, "--out", target, *flag), str(target))
+    assert snapshot(target) == before
+    assert sorted(p.name for p in target.parent.iterdir()) == around      # no .tmp-*, .old-*, .lock
+
+
+def test_report_replaces_an_earlier_report_only_when_asked(workdirs):
+    runs = workdirs[1]
+    ev = _fake_eval(runs)
+    assert invoke("report", ev, "--out", runs / "rep").exit_code == 0
+    before = snapshot(runs / "rep")
+    _fails(invoke("report", ev, "--out", runs / "rep"), "already exists (pass --overwrite")
+    assert snapshot(runs / "rep") == before
+    ok = invoke("report", ev, "--out", runs / "rep", "--overwrite")
+    assert ok.exit_code == 0, ok.output
+    assert sorted(p.name for p in runs.iterdir()) == ["ev", "rep"]
+
+
+def test_evaluate_overwrite_refuses_a_dataset(workdirs):
+    from tests.test_evaluate import tiny_run
+    ds, runs = workdirs
+    tiny_run(runs / "tiny")
+    data = write_tiny_dataset(ds)
+    before = snapshot(data)
+    _fails(invoke("evaluate", "tiny", "--steps", "1", "--episodes", "1", "--envs", "1", "--seeds", "0",
+                  "--out", data, "--overwrite"), str(data), "not an earlier evaluate output")
+    assert snapshot(data) == before
+
+
+def test_fit_source_overwrite_refuses_a_user_folder(workdirs):
+    ds, runs = workdirs
+    write_tiny_dataset(ds)
+    mine = _user_folder(runs)
+    before = snapshot(mine)
+    _fails(invoke("fit-source", "tiny", "--out", "mine", "--overwrite", "--steps", "2"),
+           str(mine), "not an earlier fit-source output")
+    assert snapshot(mine) == before
+
+
+def test_train_overwrite_refuses_another_kind_of_folder(workdirs):
+    ds, runs = workdirs
+    write_tiny_dataset(ds)
+    mine = _user_folder(runs)
+    before = snapshot(mine)
+    _fails(invoke("train", "tiny", *TRAIN, "--out", "mine", "--overwrite"), str(mine), "not an earlier train output")
+    assert snapshot(mine) == before
+
+
+def test_demo_out_refuses_a_dataset_before_any_work(workdirs):
+    ds, runs = workdirs
+    data = write_tiny_dataset(ds)
+    before = snapshot(data)
+    _fails(invoke("demo", "--budget", "tiny", "--out", data), str(data), "not an earlier demo output")
+    assert snapshot(data) == before
+    assert sorted(p.name for p in ds.iterdir()) == ["tiny"]      # no demonstrations were collected
+
+
+# ---- 2. the lock before anything is touched ------------------------------------------------------
+
+def test_a_refused_overwrite_leaves_the_live_runs_checkpoint(workdirs):
+    """A second `train --overwrite` of a run that another process is writing is refused by the
+    lock, and has not deleted that run's .NAME.partial (its --resume checkpoint)."""
+    ds, runs = workdirs
+    write_tiny_dataset(ds)
+    partial = runs / ".r.partial"
+    (partial / "resume").mkdir(parents=True)
+    (partial / "resume" / "state.safetensors").write_bytes(b"the live run's checkpoint")
+    before = snapshot(partial)
+    with output_lock(runs / "r"):
+        _fails(invoke("train", "tiny", *TRAIN, "--out", "r", "--overwrite"), "another bridger process is writing it")
+    assert snapshot(partial) == before
+
+
+# ---- 3. the old data kept until the new is in place ---------------------------------------------
+
+def test_a_kill_between_the_two_renames_keeps_the_old_data(tmp_path):
+    """Killed after final -> .old-* and before .tmp-* -> final: the next writer's lock puts the
+    old folder back (the new never got into place) and drops the temporary."""
+    final = tmp_path / "out"
+    old, new = tmp_path / ".out.old-0123abcd", tmp_path / ".out.tmp-4567ef01"
+    old.mkdir()
+    (old / "data.txt").write_text("the old data")
+    new.mkdir()
+    (new / "half.txt").write_text("the new, maybe incomplete")
+    with output_lock(final):
+        pass
+    assert (final / "data.txt").read_text() == "the old data"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+def test_a_failing_rerun_after_a_kill_loses_nothing(workdirs):
+    runs = workdirs[1]
+    ev = _fake_eval(runs)
+    assert invoke("report", ev, "--out", runs / "rep").exit_code == 0
+    before = snapshot(runs / "rep")
+    os.rename(runs / "rep", runs / ".rep.old-0123abcd")       # killed between the renames
+    (runs / ".rep.tmp-4567ef01").mkdir()
+    _fails(invoke("report", ev, "--out", runs / "rep"), "already exists")
+    assert snapshot(runs / "rep") == before
+    assert sorted(p.name for p in runs.iterdir()) == ["ev", "rep"]
+
+
+def test_a_failed_second_rename_puts_the_old_folder_back(tmp_path, monkeypatch):
+    from pipeline import atomic
+    final = tmp_path / "out"
+    final.mkdir()
+    (final / "data.txt").write_text("old")
+    real = os.rename
+
+    def rename(src, dst):
+        if ".tmp-" in str(src):
+            raise OSError(28, "No space left on device", str(dst))
+        return real(src, dst)
+    monkeypatch.setattr(atomic.os, "rename", rename)
+    with pytest.raises(OSError):
+        with atomic.atomic_dir(final, overwrite=True) as tmp:
+            (tmp / "data.txt").write_text("new")
+    assert (final / "data.txt").read_text() == "old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+# ---- 4. every stage that writes holds its output's lock ------------------------------------------
+
+@pytest.mark.parametrize("stage", ["report", "fit-source", "toy", "grasp-data", "demo", "datasize", "train"])
+def test_every_writing_stage_holds_its_output_lock(workdirs, tmp_path, stage):
+    """While another process holds the lock of the output, the stage fails at once, naming it,
+    and writes nothing (two demos on one out folder no longer collect into one dataset)."""
+    ds, runs = workdirs
+    write_tiny_dataset(ds)
+    ev = _fake_eval(runs)
+    out = runs / "out"
+    args = {"report": ["report", ev, "--out", out],
+            "fit-source": ["fit-source", "tiny", "--out", "out", "--steps", "2"],
+            "toy": ["toy", "--out", out],
+            "grasp-data": ["grasp-data", "procedural", "--out", out, "--objects", "1", "--grasps", "1"],
+            "demo": ["demo", "--budget", "tiny", "--out", out],
+            "datasize": ["datasize", "--demos", tmp_path / "demos.pickle", "--out", out],
+            "train": ["train", "tiny", *TRAIN, "--out", "out"]}[stage]
+    before = snapshot(ds), sorted(p.name for p in runs.iterdir())
+    with output_lock(out):
+        _fails(invoke(*args), str(out), "another bridger process is writing it")
+    assert (snapshot(ds), sorted(p.name for p in runs.iterdir())) == before
