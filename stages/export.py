@@ -50,6 +50,33 @@ def _check_out(out: Path, overwrite: bool) -> None:
                          "--overwrite replaces only a LeRobot dataset folder or an empty one")
 
 
+def _check_meta(meta: dict, path: Path) -> None:
+    """The meta.json fields an export copies into info.json and meta/bridger.json, checked for
+    their types, so a damaged meta.json is one error naming it (not a traceback) and an export
+    never writes a folder that `ingest lerobot:` refuses."""
+    def bad(key: str, want: str) -> StageError:
+        return StageError(f"{path}: {key} is {meta.get(key)!r}; expected {want}")
+
+    fps = meta.get("fps")
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)):
+        raise bad("fps", "a number")
+    for key in ("name", "env_id", "task"):
+        if meta.get(key) is not None and not isinstance(meta[key], str):
+            raise bad(key, "a string or null")
+    for key, dim in (("obs_names", "obs_dim"), ("action_names", "action_dim")):
+        names = meta.get(key)
+        if names is not None and not (isinstance(names, list) and all(isinstance(n, str) for n in names)
+                                      and len(names) == meta[dim]):
+            raise bad(key, f"a list of {meta[dim]} strings ({dim}) or null")
+    if meta.get("success_labels") is not None and not isinstance(meta["success_labels"], bool):
+        raise bad("success_labels", "true, false or null")
+    cameras = meta.get("cameras")
+    if cameras is not None and not (isinstance(cameras, dict) and all(isinstance(v, dict) for v in cameras.values())):
+        raise bad("cameras", "an object of camera name: {height, width, ...}")
+    if meta.get("provenance") is not None and not isinstance(meta["provenance"], dict):
+        raise bad("provenance", "an object")
+
+
 def run(cfg: ExportConfig) -> Path:
     """Export dataset `cfg.dataset` to `cfg.out`; return the folder written."""
     if cfg.format not in FORMATS:
@@ -61,6 +88,7 @@ def run(cfg: ExportConfig) -> Path:
     try:
         folder = find_dataset(cfg.dataset)
         meta = load_meta(folder)
+        _check_meta(meta, folder / META_FILE)
         steps = load_checked_steps(folder, meta)
         steps.seeds = read_episode_seeds(folder / MCAP_FILE)
         attach_extras(folder, meta, steps)

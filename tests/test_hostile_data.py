@@ -457,3 +457,16 @@ def test_meta_stats_of_the_wrong_types(workdirs, tmp_path, stats):
     res = invoke("datasets", "verify", "toy")
     assert res.exit_code != 0 and res.exception is None or isinstance(res.exception, SystemExit), res.output
     assert "Traceback" not in res.output and "stats" in res.output, res.output
+
+
+@pytest.mark.parametrize("key,value", [("fps", "20"), ("fps", None), ("task", ["a"]), ("env_id", 5),
+                                       ("name", 3), ("obs_names", "abc"), ("obs_names", ["a"]), ("action_names", [1, 2, 3]),
+                                       ("cameras", ["cam"]), ("cameras", {"cam": 5}), ("provenance", "a string"),
+                                       ("success_labels", "yes")], ids=str)
+def test_export_refuses_meta_of_the_wrong_types(workdirs, tmp_path, key, value):
+    """meta.json fields the export copies into info.json and bridger.json are checked, so an
+    export never writes a folder its own ingest refuses."""
+    folder = make_dataset(workdirs[0], "toy")
+    edit_json(folder / "meta.json", lambda m: m.__setitem__(key, value))
+    fails(workdirs, "export", "lerobot", "toy", "--out", tmp_path / "o", says=f"{folder / 'meta.json'}: {key}")
+    assert not (tmp_path / "o").exists()
