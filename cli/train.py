@@ -87,6 +87,11 @@ def train(
                                               "(sde, published) or --gamma-scale >= 0.1]"),
     times: str = typer.Option(defaults.TIMES,
                               help="bridger: training times: uniform (t ~ U(0,1)) | beta (uniform in β(t))"),
+    coupling: str = typer.Option("independent",
+                                 help="bridger: which source draw a demonstrated chunk is trained with: "
+                                      "independent (a0 ~ π0(·|obs)) | ot (minibatch optimal transport among a "
+                                      "window's 8 nearest windows) | posterior (a CVAE's q(z|a1, obs); "
+                                      "sampling always draws from the prior)"),
     sampler: str = typer.Option(defaults.SAMPLER,
                                 help="bridger: jump | ode | sde | heun | published (recorded for evaluation; "
                                      "`bridger evaluate --sampler` overrides it; see README)"),
@@ -125,7 +130,7 @@ def train(
     _check_numbers(seed=seed, lr=lr, weight_decay=weight_decay, gamma_scale=gamma_scale, eps_scale=eps_scale)
     cfg = train_stage.TrainRunConfig(
         dataset=dataset, method=method, source=source, interpolant=interpolant, power=power,
-        gamma_scale=gamma_scale, eps_scale=eps_scale, velocity=velocity, score=score, times=times, sampler=sampler,
+        gamma_scale=gamma_scale, eps_scale=eps_scale, velocity=velocity, score=score, times=times, coupling=coupling, sampler=sampler,
         prediction=prediction, net=net,
         down_dims=_dims(down_dims), hidden=hidden, depth=depth, steps=steps, batch_size=batch_size,
         lr=lr, weight_decay=weight_decay, warmup_steps=warmup_steps, grad_accum=grad_accum,

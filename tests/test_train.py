@@ -195,6 +195,34 @@ def test_a_fitted_cvae_source_trains_and_one_for_other_horizons_is_refused(tiny)
     assert sorted(p.name for p in tiny.iterdir()) == ["b", "cv16", "cv8"]
 
 
+def test_couplings_train_and_are_refused_where_they_do_not_apply(tiny):
+    """--coupling ot and posterior train from a CVAE (recorded in config.json; the
+    independent default leaves the identity of earlier runs as it was), ot also from the
+    Gaussian; posterior needs an encoder, and DDIM takes no coupling."""
+    fit = ["fit-source", "tiny", "--steps", "2", "--batch-size", "8", "--hidden", "16", "--latent-dim", "2",
+           "--obs-horizon", "2", "--pred-horizon", "8", "--action-horizon", "4", "--out", "cv"]
+    assert runner.invoke(load_commands(), fit).exit_code == 0
+    base = [*MLP, *SHORT, "--steps", "3", "--batch-size", "8"]
+    weights = {}
+    for coupling, source in (("independent", "cvae:cv"), ("ot", "cvae:cv"), ("posterior", "cvae:cv+noise=0.1"),
+                             ("ot", "gaussian")):
+        name = f"{coupling}-{source.partition(':')[0]}"
+        res = invoke("--source", source, "--coupling", coupling, *base, "--out", name)
+        assert res.exit_code == 0, res.output
+        config = json.loads((tiny / name / "config.json").read_text())
+        assert config["coupling"] == coupling
+        weights[name] = tensors(tiny / name)
+    assert "coupling" not in json.loads((tiny / "independent-cvae" / "manifest.json").read_text())["config"]
+    # same seed, same batches: only the pairing differs, and it changes the weights
+    assert any(not torch.equal(weights["ot-cvae"][k], weights["independent-cvae"][k]) for k in weights["ot-cvae"])
+    for args, says in ((["--source", "gaussian", "--coupling", "posterior"], "--source gaussian has no encoder"),
+                       (["--method", "ddim", "--coupling", "ot"], "--method ddim trains with the independent"),
+                       (["--coupling", "sinkhorn"], "--coupling 'sinkhorn'")):
+        res = invoke(*args, *base, "--out", "bad")
+        assert res.exit_code == 2 and says in said(res), res.output
+        assert not (tiny / "bad").exists()
+
+
 # ---- bad input ----------------------------------------------------------------------------------------
 BAD = {
     "unknown dataset": (["--steps", "2"], "no dataset named 'nope'", "nope"),

@@ -48,6 +48,18 @@ def check_coupling(name: str) -> str:
     return name
 
 
+def has_posterior(source) -> bool:
+    """Whether `source` (through any degradation wrappers, which keep theirs in `.base`) ends
+    in a source with an encoder: a CVAE."""
+    while source is not None:
+        if not hasattr(source, "sample_posterior"):
+            return False
+        if not hasattr(source, "base"):
+            return True
+        source = source.base
+    return False
+
+
 def sq_cost(a1: Tensor, a0: Tensor) -> Tensor:
     """(..., n, m) squared Euclidean distances between the flattened chunks a1 (..., n, *)
     and a0 (..., m, *)."""
@@ -118,3 +130,42 @@ def posterior_gap(mu: Tensor, logvar: Tensor) -> dict[str, float]:
     agg_var = (var + mu ** 2).mean(0) - agg_mean ** 2
     return {"kl_mean": float(kl.mean()), "aggregate_mean_abs": float(agg_mean.abs().mean()),
             "aggregate_var_mean": float(agg_var.mean())}
+
+
+class TrainingPairs:
+    """The source draws of a training batch under a coupling, for `pipeline/train_run.py`.
+
+    rows (W, H): each window's row indices into obs_all (N, O) and act_all (N, A), all on one
+    device; a window's observation is its first `obs_horizon` rows. `ot` builds the table of
+    each window's `group` − 1 nearest windows (flattened normalised observations) once.
+    """
+
+    def __init__(self, kind: str, source, rows: Tensor, obs_all: Tensor, act_all: Tensor, obs_horizon: int,
+                 group: int = GROUP):
+        self.kind, self.source = check_coupling(kind), source
+        self.rows, self.act_all, self.group = rows, act_all, group
+        if kind != "independent" and source is None:
+            raise ValueError(f"coupling {kind}: needs a source (DDIM starts from N(0, I) by definition)")
+        if kind == "posterior" and not has_posterior(source):
+            raise ValueError(f"coupling posterior: source {getattr(source, 'ref', source)!r} has no encoder "
+                             f"q(z | a1, obs); it needs a CVAE source (cvae:RUN)")
+        self.table = None
+        if kind == "ot":
+            if rows.shape[0] < group:
+                raise ValueError(f"coupling ot: {rows.shape[0]} windows, fewer than a group of {group}")
+            feats = obs_all[rows[:, :obs_horizon]].flatten(1)
+            self.table = neighbours(feats, group - 1)
+
+    def __call__(self, take: Tensor, obs: Tensor, a1: Tensor, generator) -> Tensor | None:
+        """a0 (b, H, A) for the windows `take` (b,), their obs (b, To, O) and chunks a1."""
+        if self.source is None:
+            return None
+        if self.kind == "independent":
+            return self.source.sample(obs, generator)
+        if self.kind == "posterior":
+            return self.source.sample_posterior(a1, obs, generator)
+        m = self.group
+        group = torch.cat([take[:, None], self.table[take]], 1)                  # (b, m): itself first
+        targets = self.act_all[self.rows[group]]                                  # (b, m, H, A)
+        draws = self.source.sample(obs.repeat_interleave(m, 0), generator).reshape(targets.shape)
+        return ot_pair_grouped(targets, draws)

@@ -172,6 +172,20 @@ class Cvae(nn.Module):
         return out
 
 
+    @torch.no_grad()
+    def sample_posterior(self, action: Tensor, obs: Tensor, generator: torch.Generator | None = None,
+                         decoder_noise: float = 0.0) -> Tensor:
+        """The `posterior` coupling's training draw: z ~ q(z | action, obs), decoded. action
+        (B, H, A) and obs (B, To, O) normalised -> (B, H, A) normalised."""
+        mu, logvar = self.encode(action, obs)
+        eps = torch.randn(mu.shape, device=mu.device, dtype=mu.dtype, generator=generator)
+        out = self.decode(mu + torch.exp(0.5 * logvar) * eps, obs)
+        if decoder_noise > 0:
+            out = out + decoder_noise * torch.randn(out.shape, device=out.device, dtype=out.dtype,
+                                                    generator=generator)
+        return out
+
+
 def resolve_device(device: str | torch.device | None) -> torch.device:
     """"auto" (or None) -> cuda when available, else cpu."""
     if device is None or str(device) == "auto":
@@ -333,6 +347,20 @@ class CvaeSource:
         if self.renormalize:
             x = self.run_normalizer.obs.normalize(self.ctx_normalizer.obs.unnormalize(x))
         a = self.model.sample(x, generator, self.decoder_noise)
+        if self.renormalize:
+            a = self.ctx_normalizer.action.normalize(self.run_normalizer.action.unnormalize(a))
+        return a.to(obs.dtype)
+
+    def sample_posterior(self, action: Tensor, obs: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        """The `posterior` coupling (pipeline/bridge/couplings.py): a0 decoded from
+        z ~ q(z | a1, obs) instead of the prior. Same units and devices as `sample`."""
+        if next(self.model.parameters()).device != obs.device:
+            self.model.to(obs.device)
+        x, y = obs.float(), action.float()
+        if self.renormalize:
+            x = self.run_normalizer.obs.normalize(self.ctx_normalizer.obs.unnormalize(x))
+            y = self.run_normalizer.action.normalize(self.ctx_normalizer.action.unnormalize(y))
+        a = self.model.sample_posterior(y, x, generator, self.decoder_noise)
         if self.renormalize:
             a = self.ctx_normalizer.action.normalize(self.run_normalizer.action.unnormalize(a))
         return a.to(obs.dtype)

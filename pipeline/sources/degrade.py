@@ -58,7 +58,13 @@ class NoisySource:
         self.base, self.sigma, self.ref = base, float(sigma), ref
 
     def sample(self, obs: Tensor, generator: torch.Generator | None = None) -> Tensor:
-        a0 = self.base.sample(obs, generator)
+        return self._noisy(self.base.sample(obs, generator), generator)
+
+    def sample_posterior(self, action: Tensor, obs: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        """The base's posterior draw (the `posterior` coupling), blurred the same way."""
+        return self._noisy(self.base.sample_posterior(action, obs, generator), generator)
+
+    def _noisy(self, a0: Tensor, generator) -> Tensor:
         return a0 + self.sigma * torch.randn(a0.shape, device=a0.device, dtype=a0.dtype, generator=generator)
 
 
@@ -72,7 +78,13 @@ class BlendSource:
         self.gaussian = GaussianSource(ctx)
 
     def sample(self, obs: Tensor, generator: torch.Generator | None = None) -> Tensor:
-        a0 = self.base.sample(obs, generator)                                  # (B, H, A)
+        return self._blend(self.base.sample(obs, generator), obs, generator)
+
+    def sample_posterior(self, action: Tensor, obs: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        """The base's posterior draw (the `posterior` coupling), mixed the same way."""
+        return self._blend(self.base.sample_posterior(action, obs, generator), obs, generator)
+
+    def _blend(self, a0: Tensor, obs: Tensor, generator) -> Tensor:
         noise = self.gaussian.sample(obs, generator).to(a0.dtype)              # (B, H, A)
         pick = torch.rand((a0.shape[0], 1, 1), device=a0.device, generator=generator) < self.p
         return torch.where(pick, noise, a0)
