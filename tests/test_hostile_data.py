@@ -453,7 +453,8 @@ def test_minari_flags_that_are_not_flags_are_refused(tmp_path, workdirs, monkeyp
 def test_meta_stats_of_the_wrong_types(workdirs, tmp_path, stats):
     folder = make_dataset(workdirs[0], "toy")
     edit_json(folder / "meta.json", lambda m: m.__setitem__("stats", stats))
-    fails(workdirs, "export", "lerobot", "toy", "--out", tmp_path / "o", says=f"{folder / 'steps.parquet'}")
+    text = fails(workdirs, "export", "lerobot", "toy", "--out", tmp_path / "o", says=f"{folder}")
+    assert "stats" in text
     res = invoke("datasets", "verify", "toy")
     assert res.exit_code != 0 and res.exception is None or isinstance(res.exception, SystemExit), res.output
     assert "Traceback" not in res.output and "stats" in res.output, res.output
