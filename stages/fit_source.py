@@ -11,6 +11,7 @@ skipped (unless overwrite).
 """
 from __future__ import annotations
 
+import math
 import re
 import time
 from dataclasses import asdict, dataclass
@@ -87,8 +88,10 @@ def _check(cfg: FitSourceConfig) -> None:
     for name in ("steps", "batch_size", "latent_dim", "hidden", "depth"):
         if getattr(cfg, name) < 1:
             raise StageError(f"--{name.replace('_', '-')} must be at least 1 (got {getattr(cfg, name)})")
-    if cfg.lr <= 0 or cfg.beta < 0:
-        raise StageError(f"need --lr > 0 and --beta >= 0 (got {cfg.lr}, {cfg.beta})")
+    if not (math.isfinite(cfg.lr) and cfg.lr > 0 and math.isfinite(cfg.beta) and cfg.beta >= 0):
+        raise StageError(f"need finite --lr > 0 and --beta >= 0 (got {cfg.lr}, {cfg.beta})")
+    if not 0 <= cfg.seed <= 2 ** 63 - 1:
+        raise StageError(f"--seed {cfg.seed}: must be in [0, {2 ** 63 - 1}]")
     for name in ("windows", "episodes"):
         if getattr(cfg, name) is not None and getattr(cfg, name) < 1:
             raise StageError(f"--{name} must be at least 1 (got {getattr(cfg, name)})")

@@ -339,3 +339,18 @@ def test_kill_9_of_a_job_runner_leaves_no_worker_alive_nested_ones_too(tmp_path)
         for p in started:
             if _alive(p):
                 os.kill(p, signal.SIGKILL)
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--seed", str(2 ** 64)], "--seed"), (["--seed", "-1"], "--seed"), (["--lr", "inf"], "--lr"),
+    (["--lr", "nan"], "--lr"), (["--beta", "nan"], "--beta"), (["--beta", "inf"], "--beta"),
+])
+def test_fit_source_numbers_out_of_range(workdirs, args, says):
+    from tests.cli import invoke
+    from tests.test_train import write_tiny_dataset
+
+    write_tiny_dataset(workdirs[0])
+    _fails(invoke("fit-source", "tiny", "--steps", "2", "--batch-size", "8", "--hidden", "32", "--latent-dim", "4",
+                  "--obs-horizon", "2", "--pred-horizon", "8", "--action-horizon", "4", "--device", "cpu",
+                  "--out", "c", *args), says)
+    assert list(workdirs[1].iterdir()) == []
