@@ -27,28 +27,54 @@ class App(typer.Typer):
         register = super().command(*args, **kwargs)
 
         def decorator(fn):
-            @functools.wraps(fn)
-            def run(*a, **kw):
-                from pipeline.errors import UserError  # noqa: PLC0415
-
-                previous = _exit_on_sigterm()
-                try:
-                    return fn(*a, **kw)
-                except UserError as exc:
-                    print(f"Error: {exc}", file=sys.stderr)
-                    raise typer.Exit(exc.exit_code) from None
-                except OSError as exc:
-                    if exc.errno not in _FILESYSTEM_ERRORS:
-                        raise
-                    where = f"{exc.filename}: " if exc.filename else ""
-                    print(f"Error: {where}{exc.strerror or exc} (nothing half-written was left)", file=sys.stderr)
-                    raise typer.Exit(2) from None
-                finally:
-                    if previous is not None:
-                        signal.signal(signal.SIGTERM, previous)
-            register(run)
+            register(_user_errors(fn))
             return fn
         return decorator
+
+    def callback(self, *args, **kwargs):
+        """A group's callback (`bridger datasets` with no subcommand runs one) is wrapped as
+        a command is: its UserError is one line and exit 2 too, not a traceback."""
+        register = super().callback(*args, **kwargs)
+
+        def decorator(fn):
+            register(_user_errors(fn))
+            return fn
+        return decorator
+
+
+def _user_errors(fn):
+    """`fn` with a UserError (or a full disk, a quota, a read-only or forbidden folder) turned
+    into "Error: ..." on stderr and exit code 2, and SIGTERM into a clean exit."""
+    @functools.wraps(fn)
+    def run(*a, **kw):
+        from pipeline.errors import UserError  # noqa: PLC0415
+
+        previous = _exit_on_sigterm()
+        try:
+            return fn(*a, **kw)
+        except UserError as exc:
+            print(f"Error: {exc}", file=sys.stderr)
+            raise typer.Exit(exc.exit_code) from None
+        except OSError as exc:
+            if exc.errno not in _FILESYSTEM_ERRORS:
+                raise
+            print(f"Error: {filesystem_message(exc)}", file=sys.stderr)
+            raise typer.Exit(2) from None
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGTERM, previous)
+    return run
+
+
+def filesystem_message(exc: OSError) -> str:
+    """One line for a filesystem error that is the user's to fix: the file, what happened,
+    and (a full disk, a quota) that nothing half-written was left."""
+    where = f"{exc.filename}: " if exc.filename else ""
+    what = exc.strerror or str(exc)
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        what += " (the disk is full" + (" or the quota is used up" if exc.errno == errno.EDQUOT else "") \
+                + "; free some space and run it again)"
+    return f"{where}{what}; nothing half-written was left"
 
 
 # a full disk, a quota, a read-only or forbidden folder: the user's to fix, not a bug

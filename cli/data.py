@@ -12,6 +12,7 @@ from typing import Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
@@ -86,7 +87,7 @@ def datasets_list(ctx: typer.Context) -> None:
     table = Table("name", "env", "episodes", "steps", "size", "source")
     for r in rows:
         if "error" in r:
-            table.add_row(r["name"], f"[red]{r['error']}[/red]", "", "", "", "")
+            table.add_row(escape(r["name"]), f"[red]{escape(r['error'])}[/red]", "", "", "", "")
         else:
             table.add_row(r["name"], str(r["env_id"]), str(r["episodes"]), str(r["steps"]),
                           _mb(r["size_bytes"]), str(r["source"]))

@@ -24,15 +24,16 @@ def list_datasets() -> list[dict]:
     for folder in sorted(root.iterdir()) if root.is_dir() else []:
         if folder.name.startswith(".") or not (folder / "meta.json").is_file():
             continue
-        try:
+        try:       # one broken dataset is a row saying why, never the end of the listing
             meta = load_meta(folder)
+            rows.append({"name": folder.name, "env_id": meta.get("env_id"),
+                         "episodes": meta.get("num_episodes"), "steps": meta.get("num_steps"),
+                         "size_bytes": _size_bytes(folder),
+                         "source": (meta.get("provenance") or {}).get("source")})
         except DataError as exc:
-            rows.append({"name": folder.name, "error": str(exc)})
-            continue
-        rows.append({"name": folder.name, "env_id": meta.get("env_id"),
-                     "episodes": meta.get("num_episodes"), "steps": meta.get("num_steps"),
-                     "size_bytes": _size_bytes(folder),
-                     "source": meta.get("provenance", {}).get("source")})
+            rows.append({"name": folder.name, "error": f"broken: {exc}"})
+        except (OSError, ValueError, TypeError, AttributeError, KeyError) as exc:
+            rows.append({"name": folder.name, "error": f"broken: {folder}: {type(exc).__name__}: {exc}"})
     return rows
 
 

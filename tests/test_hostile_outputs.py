@@ -199,3 +199,50 @@ def test_every_writing_stage_holds_its_output_lock(workdirs, tmp_path, stage):
     with output_lock(out):
         _fails(invoke(*args), str(out), "another bridger process is writing it")
     assert (snapshot(ds), sorted(p.name for p in runs.iterdir())) == before
+
+
+# ---- 7. a bad root or a bad meta.json: exit 2 naming it; the listing goes on -----------------------
+
+def test_datasets_of_a_root_that_is_a_file(workdirs, tmp_path):
+    afile = tmp_path / "afile"
+    afile.write_text("")
+    _fails(invoke("datasets", env={"BRIDGER_DATASETS": str(afile)}), f"BRIDGER_DATASETS={afile}: is a file")
+
+
+BAD_META = {"stats-list": ({"stats": []}, "stats is []"),
+            "stats-number": ({"stats": {"observation": 5}}, "stats.observation is 5"),
+            "stats-string": ({"stats": "str"}, "stats is 'str'"),
+            "stat-strings": ({"stats": {"observation": {"min": "abc"}}}, "stats.observation.min is 'abc'"),
+            "provenance-string": ({"provenance": "str"}, "provenance is 'str'")}
+
+
+def _bad_dataset(ds: Path, case: str) -> Path:
+    folder = write_tiny_dataset(ds, case)
+    meta = json.loads((folder / "meta.json").read_text())
+    meta.update(BAD_META[case][0])
+    (folder / "meta.json").write_text(json.dumps(meta))
+    return folder
+
+
+@pytest.mark.parametrize("case", sorted(BAD_META))
+def test_a_bad_meta_json_is_named_by_show_verify_and_export(workdirs, tmp_path, case):
+    folder = _bad_dataset(workdirs[0], case)
+    says = (str(folder / "meta.json"), BAD_META[case][1])
+    _fails(invoke("datasets", "show", case), *says)
+    _fails(invoke("datasets", "verify", case), *says)
+    _fails(invoke("export", "lerobot", case, "--out", tmp_path / "x"), *says)
+    assert not (tmp_path / "x").exists()
+
+
+def test_one_bad_dataset_does_not_break_the_listing(workdirs):
+    ds = workdirs[0]
+    write_tiny_dataset(ds, "good")
+    for case in BAD_META:
+        _bad_dataset(ds, case)
+    res = invoke("datasets")
+    assert res.exit_code == 0, res.output
+    lines = res.output.splitlines()
+    assert any("good" in line and "test" in line for line in lines)        # its source, provenance.source
+    for case in BAD_META:
+        row = next(line for line in lines if f" {case} " in line)
+        assert "broken" in row and "meta.json" in row, res.output

@@ -78,7 +78,31 @@ def load_meta(folder: str | Path) -> dict:
     for key in ("obs_dim", "action_dim", "num_steps", "num_episodes"):
         if not isinstance(meta.get(key), int) or isinstance(meta.get(key), bool) or meta[key] < 0:
             raise DataError(f"{path}: {key} is {meta.get(key)!r}, not a count")
+    _check_stats(path, meta.get("stats"))
+    if "provenance" in meta and not isinstance(meta["provenance"], dict):
+        raise DataError(f"{path}: provenance is {_brief(meta['provenance'])}, not an object")
     return meta
+
+
+def _brief(value) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _check_stats(path: Path, stats) -> None:
+    """meta.json's stats: {column: {statistic: [numbers]}} (absent is allowed), so that no
+    reader of it meets a list, a number or a string where an object or numbers belong."""
+    if stats is None:
+        return
+    if not isinstance(stats, dict):
+        raise DataError(f"{path}: stats is {_brief(stats)}, not an object of per-column statistics")
+    for column, per in stats.items():
+        if not isinstance(per, dict):
+            raise DataError(f"{path}: stats.{column} is {_brief(per)}, not an object of statistics (min, max, ...)")
+        for stat, values in per.items():
+            if not isinstance(values, list) or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                       for v in values):
+                raise DataError(f"{path}: stats.{column}.{stat} is {_brief(values)}, not a list of numbers")
 
 
 def load_steps(folder: str | Path) -> Steps:
