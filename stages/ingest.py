@@ -254,6 +254,9 @@ def run(cfg: IngestConfig, progress: Callable[[str, int | None], Callable[[int],
         raise StageError(f"--fps {cfg.fps}: must be a finite number > 0")
     if cfg.action_noise is not None and not (math.isfinite(cfg.action_noise) and cfg.action_noise >= 0):
         raise StageError(f"--action-noise {cfg.action_noise}: must be a finite number >= 0")
+    if not 0 <= cfg.seed <= 2 ** 63 - max(1, cfg.episodes):
+        raise StageError(f"--seed {cfg.seed}: must be in [0, 2**63 - --episodes] (episode k resets with seed + k, "
+                         f"a 64-bit integer)")
     final = datasets_dir() / cfg.name
     if final.exists() and not cfg.overwrite:
         raise StageError(f"{final}: already exists (pass --overwrite to replace it)")

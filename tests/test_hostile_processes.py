@@ -354,3 +354,13 @@ def test_fit_source_numbers_out_of_range(workdirs, args, says):
                   "--obs-horizon", "2", "--pred-horizon", "8", "--action-horizon", "4", "--device", "cpu",
                   "--out", "c", *args), says)
     assert list(workdirs[1].iterdir()) == []
+
+
+@pytest.mark.parametrize("seed", [str(2 ** 64), str(2 ** 63), "-1"])
+def test_ingest_rollout_seed_out_of_range(workdirs, seed):
+    """Episode k of a rollout collection resets with --seed + k: a 64-bit seed, refused by name."""
+    from tests.cli import invoke
+
+    _fails(invoke("ingest", "rollout:adroit-door", "--policy", "scripted", "--episodes", "2", "--seed", seed,
+                  "--name", "x"), "--seed")
+    assert list(workdirs[0].iterdir()) == []
