@@ -22,6 +22,7 @@ current; what each setting trains and evaluates is data, in pipeline/settings.py
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -45,7 +46,7 @@ from stages import train as train_stage
 from stages.common import StageError, atomic_dir, check_out
 from stages import jobs
 from stages.demo_data import expert_policy, make_data
-from pipeline.parallel import EXECUTORS, Job, default_workers, run_jobs
+from pipeline.parallel import EXECUTORS, Job, default_workers, probe_ray_address, run_jobs
 
 # (description, total) -> set_done(n): how a stage shows progress
 Start = Callable[[str, "int | None"], Callable[[int], None]]
@@ -221,10 +222,14 @@ def _run(cfg: DemoConfig, log: Log | None, start: Start | None) -> DemoResult:
         raise StageError(f"--workers {workers}: must be at least 1")
     tasks = tasks_of(cfg)
     windows = windows_of(cfg)
-    if not cfg.train_seeds or len(set(cfg.train_seeds)) != len(cfg.train_seeds) or min(cfg.train_seeds) < 0:
-        raise StageError(f"--train-seeds {','.join(map(str, cfg.train_seeds))}: expected distinct seeds >= 0")
+    if not cfg.train_seeds or len(set(cfg.train_seeds)) != len(cfg.train_seeds) or min(cfg.train_seeds) < 0 \
+            or max(cfg.train_seeds) > 2 ** 63 - 1:
+        raise StageError(f"--train-seeds {','.join(map(str, cfg.train_seeds))}: expected distinct seeds in "
+                         f"[0, {2 ** 63 - 1}]")
     if cfg.executor not in EXECUTORS:
         raise StageError(f"--executor {cfg.executor!r}: expected one of {', '.join(EXECUTORS)}")
+    if cfg.executor == "ray" and os.environ.get("RAY_ADDRESS"):
+        probe_ray_address(os.environ["RAY_ADDRESS"])     # an unreachable cluster fails before any work
     gpus = 1.0 if cfg.executor == "ray" and resolve_device(cfg.device).type == "cuda" else 0.0
     for task in tasks:
         models_of(cfg, task)

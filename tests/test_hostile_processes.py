@@ -364,3 +364,24 @@ def test_ingest_rollout_seed_out_of_range(workdirs, seed):
     _fails(invoke("ingest", "rollout:adroit-door", "--policy", "scripted", "--episodes", "2", "--seed", seed,
                   "--name", "x"), "--seed")
     assert list(workdirs[0].iterdir()) == []
+
+
+def test_demo_on_an_unreachable_ray_address_fails_before_any_work(workdirs, monkeypatch):
+    """`demo --executor ray` checks RAY_ADDRESS before it collects or trains anything."""
+    pytest.importorskip("ray", reason="the optional extra .[ray] (make install installs it)")
+    from tests.cli import invoke
+
+    monkeypatch.setenv("RAY_ADDRESS", "127.0.0.1:1")
+    t0 = time.monotonic()
+    _fails(invoke("demo", "--budget", "tiny", "--executor", "ray", "--out", str(workdirs[1] / "d")),
+           "RAY_ADDRESS=127.0.0.1:1")
+    assert time.monotonic() - t0 < 30
+    assert list(workdirs[0].iterdir()) == [] and list(workdirs[1].iterdir()) == []
+
+
+def test_demo_train_seed_out_of_range(workdirs):
+    from tests.cli import invoke
+
+    _fails(invoke("demo", "--budget", "tiny", "--train-seeds", f"0,{2 ** 64}", "--out", str(workdirs[1] / "d")),
+           "--train-seeds")
+    assert list(workdirs[0].iterdir()) == [] and list(workdirs[1].iterdir()) == []
