@@ -49,6 +49,30 @@ def new_recording(application_id: str, path: str | Path, recording_id: str | Non
     return rec
 
 
+def rrd_problem(path: str | Path) -> str | None:
+    """Why `path` is not a readable Rerun recording (rerun's own reader opens it: its footer,
+    or without one every chunk), None when it is one."""
+    import warnings  # noqa: PLC0415
+
+    try:
+        from rerun.chunk import RrdReader  # noqa: PLC0415
+
+        with warnings.catch_warnings(record=True) as warned:
+            warnings.simplefilter("always")
+            reader = RrdReader(str(path))
+            # a complete file ends in a footer that the reader has just read and checked; one
+            # without (a truncated file, or an older format) is read through to its end
+            for _ in reader.stream().to_chunks():
+                if not warned:
+                    break
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    except Exception as exc:  # noqa: BLE001  rerun raises RuntimeError (or its own types) on a bad file
+        text = str(exc).split("\n")[0]
+        return text.removeprefix(f"Failed to read RRD file at {path}: ") or type(exc).__name__
+    return None
+
+
 def close_recording(rec: rr.RecordingStream) -> None:
     """Flush everything to the file sink and close it, so the .rrd is complete on disk."""
     rec.flush()

@@ -129,7 +129,7 @@ def test_view_plots_a_dataset_with_named_series(door_dataset, tmp_path, monkeypa
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     viewed = invoke("view", "door")
-    rrd = tmp_path / "runs" / ".views" / "door.rrd"
+    rrd = next((tmp_path / "runs" / ".views").glob("door-*.rrd"))   # keyed by the dataset's identity
     assert viewed.exit_code == 0 and str(rrd) in viewed.output, viewed.output
     check = subprocess.run([RERUN, "rrd", "verify", rrd], capture_output=True, text=True, timeout=60)
     assert check.returncode == 0, check.stdout + check.stderr

@@ -192,7 +192,8 @@ def test_view_finds_a_runs_recording_or_says_there_is_none(workdirs, monkeypatch
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     _, runs = workdirs
     (runs / "myrun" / "eval").mkdir(parents=True)
-    (runs / "myrun" / "eval" / "rollouts.rrd").write_bytes(b"")
+    from tests.test_hostile_outputs import tiny_rrd
+    tiny_rrd(runs / "myrun" / "eval" / "rollouts.rrd")      # view checks that it is a readable recording
     res = invoke("view", "myrun")
     assert res.exit_code == 0 and "eval/rollouts.rrd" in res.output, res.output
     (runs / "empty").mkdir()

@@ -246,3 +246,78 @@ def test_one_bad_dataset_does_not_break_the_listing(workdirs):
     for case in BAD_META:
         row = next(line for line in lines if f" {case} " in line)
         assert "broken" in row and "meta.json" in row, res.output
+
+
+# ---- 8. view: what it opens is what its name says --------------------------------------------------
+
+def _headless(monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+
+
+def tiny_rrd(path: Path) -> Path:
+    """A real (small) Rerun recording."""
+    import rerun as rr
+    rec = rr.RecordingStream("bridger-test")
+    rec.save(str(path))
+    rec.log("note", rr.TextLog("hello"))
+    rec.flush()
+    rec.disconnect()
+    return path
+
+
+def test_view_of_a_dataset_without_its_mcap(workdirs, monkeypatch):
+    _headless(monkeypatch)
+    folder = write_tiny_dataset(workdirs[0])
+    (folder / "episodes.mcap").unlink()
+    for flag in ([], ["--raw"]):
+        _fails(invoke("view", "tiny", *flag), str(folder / "episodes.mcap"), "missing")
+    assert not (workdirs[1] / ".views").exists() or not list((workdirs[1] / ".views").iterdir())
+
+
+@pytest.mark.parametrize("content", [b"", b"not a recording", b"RRF2garbage"])
+def test_view_of_a_file_that_is_not_a_recording(tmp_path, monkeypatch, content):
+    _headless(monkeypatch)
+    fake = tmp_path / "fake.rrd"
+    fake.write_bytes(content)
+    _fails(invoke("view", fake), str(fake), "not a readable Rerun recording")
+    mcap = tmp_path / "fake.mcap"
+    mcap.write_bytes(content)
+    _fails(invoke("view", mcap), str(mcap), "not an MCAP file")
+
+
+def test_view_of_a_truncated_recording(tmp_path, monkeypatch):
+    _headless(monkeypatch)
+    real = tiny_rrd(tmp_path / "real.rrd")
+    ok = invoke("view", real)
+    assert ok.exit_code == 0 and str(real) in ok.output, ok.output
+    cut = tmp_path / "cut.rrd"
+    cut.write_bytes(real.read_bytes()[:len(real.read_bytes()) // 2])      # a write that stopped halfway
+    _fails(invoke("view", cut), str(cut), "not a readable Rerun recording")
+
+
+# ---- 5. the view cache is keyed by the dataset's identity, not its folder name ---------------------
+
+def test_two_datasets_of_one_name_get_their_own_recordings(workdirs, tmp_path, monkeypatch):
+    from rerun.chunk import RrdReader
+    _headless(monkeypatch)
+    ds = workdirs[0]
+    write_tiny_dataset(ds, "door", episodes=2)
+    other = tmp_path / "other-root"
+    write_tiny_dataset(other, "door", episodes=3)
+
+    def viewed(env_root: Path) -> Path:
+        res = invoke("view", "door", env={"BRIDGER_DATASETS": str(env_root)})
+        assert res.exit_code == 0, res.output
+        return Path(next(w for w in res.output.split() if w.endswith(".rrd")))
+
+    def episodes(rrd: Path) -> set:
+        return {c.entity_path.split("/")[2] for c in RrdReader(str(rrd)).stream().to_chunks()
+                if c.entity_path.startswith("/episodes/")}
+    first, second = viewed(ds), viewed(other)
+    assert first != second
+    assert episodes(first) == {"ep000", "ep001"} and episodes(second) == {"ep000", "ep001", "ep002"}
+    assert viewed(ds) == first and first.is_file()                 # made once, kept while unchanged
+    os.utime(ds / "door" / "steps.parquet", ns=(1, 1))             # the dataset changed: a new recording
+    third = viewed(ds)
+    assert third != first and not first.exists() and second.is_file()
