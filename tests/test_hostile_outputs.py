@@ -321,3 +321,41 @@ def test_two_datasets_of_one_name_get_their_own_recordings(workdirs, tmp_path, m
     os.utime(ds / "door" / "steps.parquet", ns=(1, 1))             # the dataset changed: a new recording
     third = viewed(ds)
     assert third != first and not first.exists() and second.is_file()
+
+
+# ---- 6. symbolic links: never followed into a write, never left behind ------------------------------
+
+def test_a_name_that_is_a_dangling_symlink(workdirs, tmp_path):
+    from tests.test_cli_inputs import _demos
+    ds = workdirs[0]
+    (ds / "x").symlink_to(tmp_path / "nowhere")
+    for flag in ([], ["--overwrite"]):
+        _fails(invoke("ingest", f"dapg:{_demos(tmp_path)}", "--name", "x", *flag), str(ds / "x"),
+               "broken symbolic link")
+        assert sorted(p.name for p in ds.iterdir()) == ["x"] and os.readlink(ds / "x") == str(tmp_path / "nowhere")
+
+
+def test_overwrite_of_a_symlinked_dataset_leaves_no_link_behind(workdirs, tmp_path):
+    """--overwrite replaces the link by the new dataset; the folder it pointed to is not
+    touched, and no .NAME.old-* link is left."""
+    from tests.test_cli_inputs import _demos
+    ds = workdirs[0]
+    elsewhere = write_tiny_dataset(tmp_path / "elsewhere", "real")
+    before = snapshot(elsewhere)
+    (ds / "link").symlink_to(elsewhere)
+    ok = invoke("ingest", f"dapg:{_demos(tmp_path)}", "--name", "link", "--overwrite")
+    assert ok.exit_code == 0, ok.output
+    assert sorted(p.name for p in ds.iterdir()) == ["link"]
+    assert not (ds / "link").is_symlink() and (ds / "link" / "meta.json").is_file()
+    assert snapshot(elsewhere) == before
+
+
+def test_the_lock_tidies_a_replaced_link(tmp_path):
+    (tmp_path / "out").mkdir()
+    (tmp_path / ".out.old-0123abcd").symlink_to(tmp_path / "somewhere")
+    (tmp_path / "somewhere").mkdir()
+    (tmp_path / "somewhere" / "keep.txt").write_text("keep")
+    with output_lock(tmp_path / "out"):
+        pass
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out", "somewhere"]
+    assert (tmp_path / "somewhere" / "keep.txt").read_text() == "keep"
