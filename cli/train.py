@@ -36,8 +36,16 @@ def _dims(text: str) -> tuple[int, ...]:
 MAX_SEED = 2 ** 63 - 1      # torch and numpy take it; every seed derived from it is hashed (seed_for)
 
 
-def _check_numbers(seed: int, lr: float, weight_decay: float, gamma_scale: float, eps_scale: float) -> None:
+MAX_THREADS, MAX_POWER = 1024, 1000
+
+
+def _check_numbers(seed: int, lr: float, weight_decay: float, gamma_scale: float, eps_scale: float,
+                   threads: int | None = None, power: int = 3) -> None:
     """Numbers torch would refuse with a traceback, or train on into NaN: refused by name."""
+    if threads is not None and not 1 <= threads <= MAX_THREADS:
+        raise UserError(f"--threads {threads}: must be in [1, {MAX_THREADS}]")
+    if not 1 <= power <= MAX_POWER:
+        raise UserError(f"--power {power}: must be in [1, {MAX_POWER}] (α = (1−t)^m)")
     if not 0 <= seed <= MAX_SEED:
         raise UserError(f"--seed {seed}: must be in [0, {MAX_SEED}]")
     if not (math.isfinite(lr) and lr > 0):
@@ -127,7 +135,8 @@ def train(
     normalizer.json, train.parquet and manifest.json under $BRIDGER_RUNS/NAME."""
     from stages import train as train_stage  # noqa: PLC0415  (torch: only when a command runs)
 
-    _check_numbers(seed=seed, lr=lr, weight_decay=weight_decay, gamma_scale=gamma_scale, eps_scale=eps_scale)
+    _check_numbers(seed=seed, lr=lr, weight_decay=weight_decay, gamma_scale=gamma_scale, eps_scale=eps_scale,
+                   threads=threads, power=power)
     cfg = train_stage.TrainRunConfig(
         dataset=dataset, method=method, source=source, interpolant=interpolant, power=power,
         gamma_scale=gamma_scale, eps_scale=eps_scale, velocity=velocity, score=score, times=times, coupling=coupling, sampler=sampler,

@@ -120,6 +120,7 @@ def test_ingest_fps_whose_log_times_do_not_fit(tmp_path, workdirs, fps):
     (["--weight-decay", "nan"], "--weight-decay"), (["--weight-decay", "inf"], "--weight-decay"),
     (["--weight-decay", "-1"], "--weight-decay"), (["--lr", "inf"], "--lr"), (["--lr", "nan"], "--lr"),
     (["--gamma-scale", "inf"], "--gamma-scale"), (["--eps-scale", "inf"], "--eps-scale"),
+    (["--threads", str(2 ** 40)], "--threads"), (["--power", str(2 ** 70)], "--power"),
 ])
 def test_train_numbers_out_of_range(workdirs, args, says):
     from tests.cli import invoke
