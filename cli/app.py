@@ -60,6 +60,15 @@ def _user_errors(fn):
                 raise
             print(f"Error: {filesystem_message(exc)}", file=sys.stderr)
             raise typer.Exit(2) from None
+        except Exception as exc:
+            from pipeline.atomic import disk_full  # noqa: PLC0415
+
+            reason = disk_full(exc)    # another writer's (safetensors, arrow) "no space left"
+            if reason is None:
+                raise
+            print(f"Error: the disk is full ({reason}): {exc}; free some space and run it again",
+                  file=sys.stderr)
+            raise typer.Exit(2) from None
         finally:
             if previous is not None:
                 signal.signal(signal.SIGTERM, previous)

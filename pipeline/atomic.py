@@ -3,6 +3,7 @@ rename it into place when complete, so an interrupted writer leaves nothing half
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import shutil
@@ -19,18 +20,57 @@ def _umask() -> int:
     return mask
 
 
+class DiskFull(UserError):
+    """A file could not be written because the disk (or the user's quota) is full."""
+
+    def __init__(self, path: str | Path, reason: str):
+        self.path, self.reason = Path(path), reason
+        full = "the quota is used up" if reason == _FULL[errno.EDQUOT] else "the disk is full"
+        super().__init__(f"{path}: {reason} ({full}, so it could not be written); nothing half-written "
+                         f"was left (free some space and run it again)")
+
+
+_FULL = {errno.ENOSPC: "No space left on device", errno.EDQUOT: "Disk quota exceeded"}
+# what writers that are not Python's own (safetensors, polars/arrow, rerun) put in their messages
+_FULL_TEXT = {"No space left on device": errno.ENOSPC, "StorageFull": errno.ENOSPC,
+              f"os error {errno.ENOSPC}": errno.ENOSPC, "Disk quota exceeded": errno.EDQUOT,
+              "QuotaExceeded": errno.EDQUOT, f"os error {errno.EDQUOT}": errno.EDQUOT}
+
+
+def disk_full(exc: BaseException) -> str | None:
+    """Why `exc` is a full disk or quota ("No space left on device"), None when it is not one:
+    an OSError ENOSPC/EDQUOT, or another writer's error whose message says so."""
+    if isinstance(exc, DiskFull):
+        return exc.reason
+    if isinstance(exc, OSError) and exc.errno in _FULL:
+        return _FULL[exc.errno]
+    if isinstance(exc, UserError) or not isinstance(exc, Exception):
+        return None
+    text = str(exc)
+    return next((_FULL[code] for needle, code in _FULL_TEXT.items() if needle in text), None)
+
+
+def _written_path(exc: BaseException, default: Path) -> Path:
+    name = getattr(exc, "filename", None) if isinstance(exc, OSError) else None
+    return exc.path if isinstance(exc, DiskFull) else Path(name) if name else default
+
+
 def atomic_file(path: str | Path, write: Callable[[Path], object]) -> None:
     """`write(tmp)` a file under a temporary name beside `path`, then rename it into place. The
     file gets the usual mode (0666 less the umask), not the 0600 that some writers (safetensors)
-    give their files, so another user can read a run that is shared with them."""
+    give their files, so another user can read a run that is shared with them. A full disk is
+    DiskFull naming `path` (the temporary file removed)."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
     try:
         write(tmp)
         os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         tmp.unlink(missing_ok=True)
+        reason = disk_full(exc)
+        if reason and not isinstance(exc, DiskFull):
+            raise DiskFull(path, reason) from exc
         raise
 
 
@@ -142,6 +182,12 @@ def atomic_dir(final: str | Path, overwrite: bool = False,
             os.rename(trash, final)      # the old one back: never neither
             raise
         _remove(trash)
-    except BaseException:
+    except BaseException as exc:
         shutil.rmtree(tmp, ignore_errors=True)
+        reason = disk_full(exc)
+        if reason:       # named as the file of `final` it was to be, not the temporary one removed
+            where = _written_path(exc, final)
+            if where == tmp or tmp in where.parents:
+                where = final / where.relative_to(tmp)
+            raise DiskFull(where, reason) from exc
         raise

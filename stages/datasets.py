@@ -5,6 +5,7 @@ import hashlib
 import os
 from pathlib import Path
 
+from pipeline.atomic import DiskFull, disk_full
 from pipeline.data.dataset import MCAP_FILE, TABLE_FILE, load_meta, verify_dataset
 from pipeline.data.steps import DataError
 from stages.common import StageError
@@ -142,6 +143,11 @@ def dataset_view(folder: Path) -> Path:
         os.replace(tmp, out)
     except DataError as exc:
         raise StageError(str(exc)) from exc
+    except Exception as exc:
+        reason = disk_full(exc)
+        if reason:
+            raise DiskFull(out, reason) from exc
+        raise
     finally:
         tmp.unlink(missing_ok=True)
     for old in views.glob(f"{folder.name}-{where}-*.rrd"):   # this dataset's earlier versions

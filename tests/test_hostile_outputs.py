@@ -168,7 +168,7 @@ def test_a_failed_second_rename_puts_the_old_folder_back(tmp_path, monkeypatch):
 
     def rename(src, dst):
         if ".tmp-" in str(src):
-            raise OSError(28, "No space left on device", str(dst))
+            raise OSError(5, "Input/output error", str(dst))
         return real(src, dst)
     monkeypatch.setattr(atomic.os, "rename", rename)
     with pytest.raises(OSError):
@@ -359,3 +359,58 @@ def test_the_lock_tidies_a_replaced_link(tmp_path):
         pass
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out", "somewhere"]
     assert (tmp_path / "somewhere" / "keep.txt").read_text() == "keep"
+
+
+# ---- 9. a full disk: which file, that the disk is full, exit 2, nothing half-written --------------
+
+def _full(*_a, **_kw):
+    raise OSError(28, "No space left on device")         # as write() raises it: no file name
+
+
+def _safetensors_full(*_a, **_kw):
+    raise RuntimeError("Error while serializing: IoError(Os { code: 28, kind: StorageFull, "
+                       "message: \"No space left on device\" })")
+
+
+@pytest.mark.parametrize("error", [_full, _safetensors_full])
+def test_a_full_disk_during_train(workdirs, monkeypatch, error):
+    import safetensors.torch
+    ds, runs = workdirs
+    write_tiny_dataset(ds)
+    monkeypatch.setattr(safetensors.torch, "save_file", error)
+    from pipeline import checkpoint
+    monkeypatch.setattr(checkpoint, "save_file", error)
+    _fails(invoke("train", "tiny", *TRAIN, "--out", "r"), str(runs / "r" / "model.safetensors"), "the disk is full",
+           "No space left on device")
+    assert sorted(p.name for p in runs.iterdir()) == []
+
+
+def test_a_full_disk_at_a_training_checkpoint(workdirs, monkeypatch):
+    from pipeline import checkpoint
+    ds, runs = workdirs
+    write_tiny_dataset(ds)
+    monkeypatch.setattr(checkpoint, "save_file", _safetensors_full)
+    _fails(invoke("train", "tiny", *MLP, *SHORT, "--steps", "4", "--batch-size", "8", "--checkpoint-every", "2",
+                  "--out", "r"), str(runs / ".r.partial" / "resume" / "state.safetensors"), "the disk is full")
+    assert not (runs / "r").exists()
+    assert not [p for p in runs.rglob("*") if ".tmp" in p.name]
+
+
+def test_a_full_disk_during_fit_source(workdirs, monkeypatch):
+    from pipeline.sources import cvae
+    ds, runs = workdirs
+    write_tiny_dataset(ds)
+    monkeypatch.setattr(cvae, "save_file", _full)
+    _fails(invoke("fit-source", "tiny", "--steps", "2", "--out", "c"), str(runs / "c" / "cvae.safetensors"),
+           "the disk is full")
+    assert sorted(p.name for p in runs.iterdir()) == []
+
+
+def test_a_full_disk_during_view(workdirs, monkeypatch):
+    from pipeline.data import dataset_view
+    _headless(monkeypatch)
+    ds, runs = workdirs
+    write_tiny_dataset(ds)
+    monkeypatch.setattr(dataset_view, "write_dataset_view", _full)
+    _fails(invoke("view", "tiny"), str(runs / ".views"), "tiny", "the disk is full")
+    assert not (runs / ".views").exists() or list((runs / ".views").iterdir()) == []
