@@ -254,6 +254,7 @@ def out_folder(cfg: EvalConfig) -> Path:
 
 
 MAX_SEED = (2 ** 63 - 1) // 10000 - 1        # seed * 10000 + episode (< 10000) fits in an int64
+MAX_STEPS = 100000                           # diffusion steps K (the paper's largest: 80)
 
 
 def check_config(cfg: EvalConfig) -> None:
@@ -271,6 +272,10 @@ def check_config(cfg: EvalConfig) -> None:
         if len(set(values)) != len(values):
             raise StageError(f"{option}: {','.join(map(str, values))} repeats a value (each would give the same "
                              f"rows twice)")
+    if cfg.torch_threads is not None and not 1 <= cfg.torch_threads <= 1024:
+        raise StageError(f"--threads {cfg.torch_threads}: must be in [1, 1024]")
+    if cfg.steps and max(cfg.steps) > MAX_STEPS:
+        raise StageError(f"--steps: K must be at most {MAX_STEPS} (got {max(cfg.steps)})")
     if cfg.episodes > 10000:
         raise StageError(f"--episodes: at most 10000 per seed (episode keys are seed * 10000 + e), got {cfg.episodes}")
     if cfg.rerun_episodes < 0 or cfg.camera_every < 0:

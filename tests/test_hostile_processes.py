@@ -386,3 +386,14 @@ def test_demo_train_seed_out_of_range(workdirs):
     _fails(invoke("demo", "--budget", "tiny", "--train-seeds", f"0,{2 ** 64}", "--out", str(workdirs[1] / "d")),
            "--train-seeds")
     assert list(workdirs[0].iterdir()) == [] and list(workdirs[1].iterdir()) == []
+
+
+@pytest.mark.parametrize("args, says", [(["--threads", str(2 ** 40)], "--threads"), (["--threads", "0"], "--threads"),
+                                        (["--steps", str(2 ** 70)], "--steps")])
+def test_evaluate_numbers_out_of_range(workdirs, args, says):
+    from tests.cli import invoke
+    from tests.test_evaluate import tiny_run
+
+    tiny_run(workdirs[1] / "tiny")
+    _fails(invoke("evaluate", "tiny", "--steps", "1", "--episodes", 1, "--seeds", "0", "--out", "e", *args), says)
+    assert not (workdirs[1] / "e").exists()
