@@ -26,13 +26,20 @@ import os
 import queue as queue_mod
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Callable
+
+from pipeline.errors import UserError
 
 Progress = Callable[[str, "int | None", "int | None"], None]   # (label, done, total); None, None: finished
 
 
 EXECUTORS = ("local", "ray")
+
+
+class WorkerDied(UserError):
+    """A worker process of `run_jobs` was killed (by a signal) while running a job."""
 PASSED_ENV = ("BRIDGER_RUNS", "BRIDGER_DATASETS", "MUJOCO_GL", "RERUN_ANALYTICS")
 
 
@@ -136,6 +143,11 @@ def run_jobs(jobs: list[Job], workers: int, progress: Progress | None = None, th
                     else:
                         results[futures[future]] = future.result()
             _drain(reports, report)
+            if isinstance(error, BrokenProcessPool):   # a worker killed by a signal (the OOM killer, say)
+                lost = [label for future, label in futures.items() if future.done() and not future.cancelled()
+                        and isinstance(future.exception(), BrokenProcessPool)]
+                raise WorkerDied(f"{', '.join(lost)}: a worker process died abruptly (killed by a signal: out of "
+                                 f"memory?); run fewer at a time or free memory") from None
             if error is not None:
                 raise error
     finally:
@@ -164,7 +176,6 @@ def ray_init():
     try:
         import ray  # noqa: PLC0415
     except ImportError:
-        from pipeline.errors import UserError  # noqa: PLC0415
         raise UserError("--executor ray: Ray is not installed (pip install -e '.[ray]')") from None
     if not ray.is_initialized():
         address = os.environ.get("RAY_ADDRESS")
@@ -183,8 +194,6 @@ def probe_ray_address(address: str, timeout: float = RAY_PROBE_TIMEOUT_S) -> Non
     within `timeout`: ray.init would retry "Failed to connect to GCS" for many minutes. "auto"
     and "local" are Ray's own words and are left to it."""
     import socket  # noqa: PLC0415
-
-    from pipeline.errors import UserError  # noqa: PLC0415
 
     if address in ("auto", "local"):
         return

@@ -28,6 +28,14 @@ def _sleeps(seconds, progress):
     return seconds
 
 
+def _killed(progress):
+    import os
+    import signal
+
+    time.sleep(0.2)
+    os.kill(os.getpid(), signal.SIGKILL)      # as the kernel's OOM killer would
+
+
 def _nested(seconds, progress):
     """A job that runs two jobs of its own in workers (as the demo's evaluations may)."""
     return run_jobs([Job("x", _sleeps, (seconds,)), Job("y", _sleeps, (seconds,))], workers=2)
@@ -40,6 +48,14 @@ def test_pool_raises_the_failing_jobs_own_error():
     wait; those are cancelled, and the error raised is the failing job's own."""
     jobs = [Job("a", _sleeps, (2.0,)), Job("b", _job_fails, ())] + [Job(f"c{i}", _sleeps, (0.1,)) for i in range(4)]
     with pytest.raises(_JobError, match="this job's own message"):
+        run_jobs(jobs, workers=2)
+
+
+def test_a_worker_killed_mid_job_is_one_line_naming_the_job():
+    """A worker killed by a signal (the OOM killer, say) is BrokenProcessPool in the parent: it
+    becomes a UserError naming the job and what to try, not a traceback."""
+    jobs = [Job("a", _sleeps, (1.0,)), Job("train big", _killed, ())]
+    with pytest.raises(UserError, match="train big.*died"):
         run_jobs(jobs, workers=2)
 
 
