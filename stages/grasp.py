@@ -43,7 +43,7 @@ from pipeline.training import seed_for
 from stages.common import StageError, atomic_dir
 from pipeline.store import device as resolve_device
 from pipeline.store import find_dataset, trained_on
-from pipeline.store import out_path, runs_dir
+from pipeline.store import out_path, output_lock, runs_dir
 from pipeline.manifest import make_manifest, manifest_is_current, write_json
 
 
@@ -220,7 +220,7 @@ def evaluate(cfg, progress=None, replace_stale: bool = False) -> Path:
         raise StageError(str(exc)) from None
     total, done = len(target.steps) * len(cfg.seeds) * len(objects), 0
     rows = []
-    with atomic_dir(final, overwrite=cfg.overwrite or replace_stale) as tmp:
+    with output_lock(final), atomic_dir(final, overwrite=cfg.overwrite or replace_stale, kinds="evaluate") as tmp:
         rrd = GraspRrd(tmp / RRD_FILE) if cfg.rerun else None
         try:
             if rrd is not None:

@@ -236,7 +236,8 @@ def run(cfg: GraspStudyConfig, log: Log | None = None) -> GraspStudyResult:
                 folders.append(grasp_evaluate(ev.EvalConfig(target=ref, task="grasp", out=f"eval-grasp-{src}",
                                                             **{**common, "steps": (0,)}), replace_stale=True))
             from stages import report  # noqa: PLC0415
-            rep = report.run(report.ReportConfig(inputs=tuple(str(f) for f in folders), out=str(out / "report"), overwrite=True))
+            rep = report.run(report.ReportConfig(inputs=tuple(str(f) for f in folders), out=str(out / "report"),
+                                                 overwrite=True))     # the study's own report, redone
         finally:
             torch.set_num_threads(previous_threads)
     wall = time.perf_counter() - t0

@@ -414,3 +414,12 @@ def test_a_full_disk_during_view(workdirs, monkeypatch):
     monkeypatch.setattr(dataset_view, "write_dataset_view", _full)
     _fails(invoke("view", "tiny"), str(runs / ".views"), "tiny", "the disk is full")
     assert not (runs / ".views").exists() or list((runs / ".views").iterdir()) == []
+
+
+def test_the_grasp_evaluation_holds_its_output_lock(workdirs):
+    ds, runs = workdirs
+    assert invoke("grasp-data", "procedural", "--out", "g", "--objects", "1", "--grasps", "2").exit_code == 0
+    with output_lock(runs / "eval-grasp"):
+        _fails(invoke("evaluate", "gaussian", "--task", "grasp", "--dataset", "g", "--steps", "0", "--grasps", "1",
+                      "--seeds", "0", "--split", "train", "--out", "eval-grasp"), "another bridger process is writing it")
+    assert not (runs / "eval-grasp").exists()
