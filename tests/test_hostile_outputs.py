@@ -423,3 +423,13 @@ def test_the_grasp_evaluation_holds_its_output_lock(workdirs):
         _fails(invoke("evaluate", "gaussian", "--task", "grasp", "--dataset", "g", "--steps", "0", "--grasps", "1",
                       "--seeds", "0", "--split", "train", "--out", "eval-grasp"), "another bridger process is writing it")
     assert not (runs / "eval-grasp").exists()
+
+
+def test_collect_holds_its_datasets_lock(workdirs):
+    """The demo's collect stage locks the dataset it writes: a second collector fails at once
+    instead of collecting into it while the first reads it."""
+    ds, runs = workdirs
+    with output_lock(ds / "demo-door-scripted-tiny"):
+        _fails(invoke("demo", "--budget", "tiny", "--out", runs / "d"), str(ds / "demo-door-scripted-tiny"),
+               "another bridger process is writing it")
+    assert sorted(p.name for p in ds.iterdir()) == [] and not (runs / "d").exists()
