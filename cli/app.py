@@ -60,9 +60,15 @@ def _user_errors(fn):
                 raise
             print(f"Error: {filesystem_message(exc)}", file=sys.stderr)
             raise typer.Exit(2) from None
+        except MemoryError:
+            print(f"Error: {OUT_OF_MEMORY}", file=sys.stderr)
+            raise typer.Exit(2) from None
         except Exception as exc:
             from pipeline.atomic import disk_full  # noqa: PLC0415
 
+            if _out_of_memory(exc):   # torch's allocators raise RuntimeError subclasses
+                print(f"Error: {OUT_OF_MEMORY} ({str(exc).splitlines()[0][:200]})", file=sys.stderr)
+                raise typer.Exit(2) from None
             reason = disk_full(exc)    # another writer's (safetensors, arrow) "no space left"
             if reason is None:
                 raise
@@ -84,6 +90,18 @@ def filesystem_message(exc: OSError) -> str:
         what += " (the disk is full" + (" or the quota is used up" if exc.errno == errno.EDQUOT else "") \
                 + "; free some space and run it again)"
     return f"{where}{what}; nothing half-written was left"
+
+
+OUT_OF_MEMORY = ("out of memory: the options ask for more than this machine has (try a smaller --batch-size, "
+                 "network, --envs or --env-workers); nothing half-written was left")
+
+
+def _out_of_memory(exc: Exception) -> bool:
+    """torch's CPU allocator ("DefaultCPUAllocator: can't allocate memory") or CUDA's
+    (torch.OutOfMemoryError), whichever raised it."""
+    text = str(exc)
+    return isinstance(exc, RuntimeError) and (type(exc).__name__ == "OutOfMemoryError"
+                                              or "can't allocate memory" in text or "out of memory" in text)
 
 
 # a full disk, a quota, a read-only or forbidden folder: the user's to fix, not a bug

@@ -82,6 +82,7 @@ def test_manifest_is_not_current_once_an_output_is_gone_or_changed(tmp_path):
 
 def test_a_run_whose_weights_were_deleted_is_not_current(workdirs):
     from stages import train as train_stage
+    from tests.cli import invoke
     from tests.test_train import write_tiny_dataset
 
     ds, runs = workdirs
@@ -364,6 +365,7 @@ def test_kill_9_of_a_job_runner_leaves_no_worker_alive_nested_ones_too(tmp_path)
 ])
 def test_fit_source_numbers_out_of_range(workdirs, args, says):
     from tests.cli import invoke
+    from tests.cli import invoke
     from tests.test_train import write_tiny_dataset
 
     write_tiny_dataset(workdirs[0])
@@ -413,3 +415,18 @@ def test_evaluate_numbers_out_of_range(workdirs, args, says):
     tiny_run(workdirs[1] / "tiny")
     _fails(invoke("evaluate", "tiny", "--steps", "1", "--episodes", 1, "--seeds", "0", "--out", "e", *args), says)
     assert not (workdirs[1] / "e").exists()
+
+
+def test_options_that_need_more_memory_than_there_is_are_one_line(workdirs):
+    """A network too large to allocate (torch's CPU allocator refuses it at once) is exit 2
+    with one line naming the cause, no traceback and no run folder."""
+    from tests.cli import invoke
+    from tests.test_train import write_tiny_dataset
+
+    write_tiny_dataset(workdirs[0])
+    res = invoke("train", "tiny", "--net", "mlp", "--hidden", 3_000_000, "--depth", 1, "--steps", 1,
+                 "--obs-horizon", 2, "--pred-horizon", 8, "--action-horizon", 4, "--out", "huge")
+    assert res.exit_code == 2, res.output
+    assert "out of memory" in res.output and "Traceback" not in res.output
+    assert not (workdirs[1] / "huge").exists()
+    assert [p.name for p in workdirs[1].iterdir() if not p.name.startswith(".huge.lock")] == []
