@@ -271,35 +271,26 @@ def _alive(pid: int) -> bool:
     return state not in ("Z", "X")
 
 
-@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="finds the children through /proc (Linux)")
-def test_kill_9_of_evaluate_leaves_no_env_worker_alive(tmp_path):
-    """`bridger evaluate --env-workers 2`, killed with SIGKILL while its two workers step their
-    episodes: within 5 s no process it started (workers, queue helpers, resource tracker) lives."""
+def _kill_9_leaves_nothing(proc, workers: int, start_within: float, settle: float, running=True) -> None:
+    """Wait until `proc` has `workers` pool workers (spawn_main children at any depth), let them
+    work `settle` s, kill -9 `proc`, and assert that none of its descendants is alive 5 s
+    later; whatever is left is killed either way."""
     import os
     import signal
-    import subprocess
 
-    from tests.test_evaluate import tiny_run
-
-    runs = tmp_path / "runs"
-    tiny_run(runs / "tiny")
-    env = {**os.environ, "BRIDGER_RUNS": str(runs), "BRIDGER_DATASETS": str(tmp_path / "datasets"),
-           "MUJOCO_GL": "egl", "RERUN_ANALYTICS": "false"}
-    proc = subprocess.Popen([str(REPO / ".venv" / "bin" / "bridger"), "evaluate", "tiny", "--steps", "1",
-                             "--episodes", "400", "--seeds", "0", "--envs", "1", "--env-workers", "2", "--out", "e"],
-                            env=env, cwd=str(tmp_path), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     started: set[int] = set()
     try:
-        deadline, workers = time.monotonic() + 60, []
+        deadline, found = time.monotonic() + start_within, []
         while time.monotonic() < deadline and proc.poll() is None:
-            workers = [p for p in _descendants(proc.pid) if "spawn_main" in _cmdline(p)]
-            if len(workers) >= 2:
+            found = [p for p in _descendants(proc.pid) if "spawn_main" in _cmdline(p)]
+            if len(found) >= workers:
                 break
             time.sleep(0.2)
-        assert len(workers) >= 2, f"the two env workers never started (exit {proc.poll()})"
-        time.sleep(4)                          # past their start-up: into the episodes
+        assert len(found) >= workers, f"{workers} workers never started ({len(found)}; exit {proc.poll()})"
+        time.sleep(settle)
         started |= _descendants(proc.pid)
-        assert all(_alive(p) for p in workers), "a worker ended before the kill"
+        if running:
+            assert all(_alive(p) for p in found), "a worker ended before the kill"
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=10)
         deadline = time.monotonic() + 5
@@ -318,11 +309,28 @@ def test_kill_9_of_evaluate_leaves_no_env_worker_alive(tmp_path):
 
 
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="finds the children through /proc (Linux)")
+def test_kill_9_of_evaluate_leaves_no_env_worker_alive(tmp_path):
+    """`bridger evaluate --env-workers 2`, killed with SIGKILL while its two workers step their
+    episodes: within 5 s no process it started (workers, queue helpers, resource tracker) lives."""
+    import os
+    import subprocess
+
+    from tests.test_evaluate import tiny_run
+
+    runs = tmp_path / "runs"
+    tiny_run(runs / "tiny")
+    env = {**os.environ, "BRIDGER_RUNS": str(runs), "BRIDGER_DATASETS": str(tmp_path / "datasets"),
+           "MUJOCO_GL": "egl", "RERUN_ANALYTICS": "false"}
+    proc = subprocess.Popen([str(REPO / ".venv" / "bin" / "bridger"), "evaluate", "tiny", "--steps", "1",
+                             "--episodes", "400", "--seeds", "0", "--envs", "1", "--env-workers", "2", "--out", "e"],
+                            env=env, cwd=str(tmp_path), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    _kill_9_leaves_nothing(proc, workers=2, start_within=60, settle=4)   # settle: into the episodes
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="finds the children through /proc (Linux)")
 def test_kill_9_of_a_job_runner_leaves_no_worker_alive_nested_ones_too(tmp_path):
     """The demo's pool (two trainings at once), each job with a pool of its own: kill -9 of
     the top process ends every worker at every level within 5 s."""
-    import os
-    import signal
     import subprocess
     import sys
 
@@ -331,32 +339,7 @@ def test_kill_9_of_a_job_runner_leaves_no_worker_alive_nested_ones_too(tmp_path)
             "run_jobs([Job('a', _nested, (300,)), Job('b', _nested, (300,))], workers=2)\n")
     proc = subprocess.Popen([sys.executable, "-c", code], cwd=str(REPO), stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
-    started: set[int] = set()
-    try:
-        deadline, workers = time.monotonic() + 90, []
-        while time.monotonic() < deadline and proc.poll() is None:
-            workers = [p for p in _descendants(proc.pid) if "spawn_main" in _cmdline(p)]
-            if len(workers) >= 6:
-                break
-            time.sleep(0.2)
-        assert len(workers) >= 6, f"2 + 2 x 2 workers never started ({len(workers)}; exit {proc.poll()})"
-        time.sleep(2)
-        started |= _descendants(proc.pid)
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=10)
-        deadline = time.monotonic() + 5
-        while time.monotonic() < deadline and any(_alive(p) for p in started):
-            time.sleep(0.1)
-        left = {p: _cmdline(p)[:120] for p in started if _alive(p)}
-        assert not left, f"alive 5 s after the parent's kill -9: {left}"
-    finally:
-        started |= _descendants(proc.pid) if proc.poll() is None else set()
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        for p in started:
-            if _alive(p):
-                os.kill(p, signal.SIGKILL)
+    _kill_9_leaves_nothing(proc, workers=6, start_within=90, settle=2, running=False)
 
 
 @pytest.mark.parametrize("args, says", [
@@ -364,7 +347,6 @@ def test_kill_9_of_a_job_runner_leaves_no_worker_alive_nested_ones_too(tmp_path)
     (["--lr", "nan"], "--lr"), (["--beta", "nan"], "--beta"), (["--beta", "inf"], "--beta"),
 ])
 def test_fit_source_numbers_out_of_range(workdirs, args, says):
-    from tests.cli import invoke
     from tests.cli import invoke
     from tests.test_train import write_tiny_dataset
 
