@@ -30,6 +30,7 @@ from pipeline.bridge.samplers import jump_sample, published_sde
 from pipeline.bridge.schedules import Interpolant
 from pipeline.metrics import emd
 from pipeline.nets import build_net
+from pipeline.store import threads
 from pipeline.toy import as_actions, as_points, sample_source, sample_target
 from pipeline.training import TrainConfig, train
 
@@ -120,20 +121,7 @@ def _ring_cell(source, interp, coupling, seed, train_steps, n, reference) -> dic
 
 
 def run(out: Path, train_steps: int = 1500, n: int = 1000, seeds=(0, 1)) -> dict:
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with threads(1):
         return {"machine": machine(), "published_fraction": published_fraction(),
                 "ring": ring(train_steps=train_steps, n=n, seeds=seeds)}
-    finally:
-        torch.set_num_threads(previous)
 
-
-if __name__ == "__main__":
-    import json
-
-    target = Path(sys.argv[1]) if len(sys.argv) > 1 else Path("runs/bench")
-    target.mkdir(parents=True, exist_ok=True)
-    fig = run(target)
-    (target / "coupling.json").write_text(json.dumps(fig, indent=2) + "\n")
-    print(json.dumps(fig, indent=2))
