@@ -487,3 +487,21 @@ def test_bare_cvae_evaluation_follows_the_cvae_weights(workdirs):
     assert invoke(*ev, "--overwrite").exit_code == 0
     redone = json.loads((runs / "e" / "manifest.json").read_text())
     assert redone["inputs"]["source.weights"]["sha256"] != manifest["inputs"]["source.weights"]["sha256"]
+
+
+def test_report_numbers_do_not_depend_on_row_order():
+    """stats.json's cells and the table's cells from the same episodes in two row orders are
+    the same floats to the last bit (a group_by's groups come in no fixed order; a mean summed
+    in another order can differ in the last bit: 0.2 vs 0.20000000000000004 was seen)."""
+    from pipeline.analysis.demo_report import cell_stats
+    from pipeline.analysis.tables import cells
+
+    rng = np.random.default_rng(0)
+    rows = [{"task": "adroit-door", "method": "ddim", "source_kind": "gaussian", "interpolant": "", "steps": k,
+             "eval": f"e{t}", "seed": s, "success": bool(rng.random() < 0.45), "subtasks": 0, "metric": "success"}
+            for k in (1, 2) for t in range(3) for s in range(7) for _ in range(20)]
+    df = pl.DataFrame(rows)
+    for _ in range(5):
+        shuffled = df.sample(fraction=1.0, shuffle=True, seed=int(rng.integers(1 << 30)))
+        assert cell_stats(shuffled) == cell_stats(df)
+        assert cells(shuffled).sort("steps").equals(cells(df).sort("steps"))

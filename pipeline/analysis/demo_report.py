@@ -22,7 +22,10 @@ def cell_stats(df: pl.DataFrame) -> list[dict]:
     out = []
     keys = ["task", "method", "source_kind", "interpolant", "steps"]
     for key, g in sorted(df.group_by(keys), key=lambda x: (*map(str, x[0][:4]), x[0][4])):
-        per_seed = g.group_by(["eval", "seed"]).agg(pl.col("success").cast(pl.Float64).mean().alias("s"))["s"].to_numpy()
+        # sorted: a group_by's groups come in no fixed order, and a float sum in another order can
+        # differ in the last bit (stats.json must be the same bytes for the same episodes)
+        per_seed = (g.group_by(["eval", "seed"]).agg(pl.col("success").cast(pl.Float64).mean().alias("s"))
+                    .sort("eval", "seed")["s"].to_numpy())
         n, succ = g.height, int(g["success"].sum())
         p = succ / n
         out.append({

@@ -109,7 +109,9 @@ def cells(df: pl.DataFrame) -> pl.DataFrame:
     per_seed = df.group_by(["task", "method", "source_kind", "interpolant", "steps", "eval", "seed", "metric"]).agg(
         pl.when(pl.col("metric").first() == "subtasks").then(pl.col("subtasks").cast(pl.Float64).mean())
         .otherwise(pl.col("success").cast(pl.Float64).mean()).alias("score"))
-    return per_seed.group_by(["task", "method", "source_kind", "interpolant", "steps", "metric"]).agg(
+    # in a fixed order: groups come in none, and a mean summed in another order can differ in the last bit
+    per_seed = per_seed.sort(["task", "method", "source_kind", "interpolant", "steps", "eval", "seed"])
+    return per_seed.group_by(["task", "method", "source_kind", "interpolant", "steps", "metric"], maintain_order=True).agg(
         pl.col("score").mean().alias("mean"), pl.col("score").std(ddof=0).alias("std"),
         pl.len().alias("seeds"))
 
