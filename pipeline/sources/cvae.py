@@ -165,11 +165,7 @@ class Cvae(nn.Module):
         """obs (B, To, O) normalised -> action chunks (B, H, A) normalised: z ~ N(0, I)."""
         z = torch.randn((obs.shape[0], self.cfg.latent_dim), device=obs.device, dtype=obs.dtype,
                         generator=generator)
-        out = self.decode(z, obs)
-        if decoder_noise > 0:
-            out = out + decoder_noise * torch.randn(out.shape, device=out.device, dtype=out.dtype,
-                                                    generator=generator)
-        return out
+        return _decoder_noise(self.decode(z, obs), decoder_noise, generator)
 
 
     @torch.no_grad()
@@ -179,11 +175,14 @@ class Cvae(nn.Module):
         (B, H, A) and obs (B, To, O) normalised -> (B, H, A) normalised."""
         mu, logvar = self.encode(action, obs)
         eps = torch.randn(mu.shape, device=mu.device, dtype=mu.dtype, generator=generator)
-        out = self.decode(mu + torch.exp(0.5 * logvar) * eps, obs)
-        if decoder_noise > 0:
-            out = out + decoder_noise * torch.randn(out.shape, device=out.device, dtype=out.dtype,
-                                                    generator=generator)
-        return out
+        return _decoder_noise(self.decode(mu + torch.exp(0.5 * logvar) * eps, obs), decoder_noise, generator)
+
+
+def _decoder_noise(out: Tensor, sigma: float, generator) -> Tensor:
+    """out + sigma·ξ, ξ ~ N(0, I) from `generator` (nothing drawn for sigma = 0)."""
+    if sigma > 0:
+        out = out + sigma * torch.randn(out.shape, device=out.device, dtype=out.dtype, generator=generator)
+    return out
 
 
 def resolve_device(device: str | torch.device | None) -> torch.device:
@@ -341,26 +340,24 @@ class CvaeSource:
 
     def sample(self, obs: Tensor, generator: torch.Generator | None = None) -> Tensor:
         """obs (B, To, O) normalised -> (B, H, A) normalised, on obs's device and dtype."""
-        if next(self.model.parameters()).device != obs.device:
-            self.model.to(obs.device)
-        x = obs.float()
-        if self.renormalize:
-            x = self.run_normalizer.obs.normalize(self.ctx_normalizer.obs.unnormalize(x))
-        a = self.model.sample(x, generator, self.decoder_noise)
-        if self.renormalize:
-            a = self.ctx_normalizer.action.normalize(self.run_normalizer.action.unnormalize(a))
-        return a.to(obs.dtype)
+        return self._in_run_units(obs, None, lambda x, _y: self.model.sample(x, generator, self.decoder_noise))
 
     def sample_posterior(self, action: Tensor, obs: Tensor, generator: torch.Generator | None = None) -> Tensor:
         """The `posterior` coupling (pipeline/bridge/couplings.py): a0 decoded from
         z ~ q(z | a1, obs) instead of the prior. Same units and devices as `sample`."""
+        return self._in_run_units(obs, action, lambda x, y: self.model.sample_posterior(y, x, generator,
+                                                                                         self.decoder_noise))
+
+    def _in_run_units(self, obs: Tensor, action: Tensor | None, fn) -> Tensor:
+        """fn(obs, action) in the CVAE run's normalisation; its chunk back in the context's."""
         if next(self.model.parameters()).device != obs.device:
             self.model.to(obs.device)
-        x, y = obs.float(), action.float()
+        x, y = obs.float(), None if action is None else action.float()
         if self.renormalize:
             x = self.run_normalizer.obs.normalize(self.ctx_normalizer.obs.unnormalize(x))
-            y = self.run_normalizer.action.normalize(self.ctx_normalizer.action.unnormalize(y))
-        a = self.model.sample_posterior(y, x, generator, self.decoder_noise)
+            if y is not None:
+                y = self.run_normalizer.action.normalize(self.ctx_normalizer.action.unnormalize(y))
+        a = fn(x, y)
         if self.renormalize:
             a = self.ctx_normalizer.action.normalize(self.run_normalizer.action.unnormalize(a))
         return a.to(obs.dtype)
