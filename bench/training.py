@@ -1,7 +1,9 @@
 """Training throughput: samples per second of one optimiser step for each variant at the
 sampling benchmark's network size (~33M-parameter U-Net per field, chunk 64 × 28), ours and
 the published algorithm's layout (three U-Nets, three losses, EMA update; bench/published.py)
-measured side by side in one run."""
+measured side by side in one run; and the demo's whole training step (residual MLP 128 × 3,
+batch 64, pipeline.training.Trainer) with the fused AdamW it uses against the per-parameter
+loop AdamW that torch uses on the CPU by default."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -15,6 +17,7 @@ from pipeline.bridge.policy import Policy, PolicyConfig
 from pipeline.bridge.schedules import Interpolant
 from pipeline.nets import build_net
 from pipeline.nets.ema import EMA
+from pipeline.training import TrainConfig, Trainer
 
 
 def _batch(batch: int):
@@ -52,6 +55,25 @@ def _published_step_fn(model: PublishedLayout, batch: int):
     return step
 
 
+def demo_step_ms(fused: bool, steps: int = 200, reps: int = 3) -> float:
+    """ms per Trainer step on the demo's network and batch (DDIM, x0), AdamW fused or not."""
+    from pipeline.bridge.ddim import DDIMConfig  # noqa: PLC0415
+
+    torch.manual_seed(0)
+    cfg = PolicyConfig(method="ddim", ddim=DDIMConfig(prediction="sample"))
+    net = build_net("mlp", heads=cfg.heads, horizon=16, action_dim=28, cond_dim=78, hidden=128, depth=3)
+    trainer = Trainer(Policy(cfg, net), TrainConfig(steps=30000, batch_size=64, warmup_steps=200))
+    if not fused:
+        trainer.opt = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=1e-6, fused=False, foreach=False)
+    gen = torch.Generator().manual_seed(0)
+    a1, cond = torch.randn(64, 16, 28), torch.randn(64, 78)
+
+    def steps_fn():
+        for _ in range(steps):
+            trainer.train_step(iter([(a1, cond, None, gen)]), 1)
+    return median_time(steps_fn, reps=reps, warmup=1) / steps * 1e3
+
+
 def run(out: Path, batch: int = 32, reps: int = 3) -> dict:
     torch.manual_seed(0)
     two = PolicyConfig(method="bridger", velocity="decomposed", score=True)   # heads v, ŝ
@@ -68,6 +90,8 @@ def run(out: Path, batch: int = 32, reps: int = 3) -> dict:
         figures["samples_per_s"][name] = batch / median_time(_step_fn(policy, batch), reps)
     published = PublishedLayout(**DOOR).train()
     figures["samples_per_s"]["published_three_nets"] = batch / median_time(_published_step_fn(published, batch), reps)
+    n = 200 if reps > 1 else 20      # the test's reps = 1: a few steps
+    figures["demo_step_ms"] = {"adamw_fused": demo_step_ms(True, n, reps), "adamw_loop": demo_step_ms(False, n, reps)}
     pub = figures["samples_per_s"]["published_three_nets"]
     figures["speedup_vs_published"] = {k: v / pub for k, v in figures["samples_per_s"].items()
                                        if k != "published_three_nets"}
