@@ -9,7 +9,8 @@ paper's k = 0 row, written as steps = 0). For every K in `steps` and every seed 
 (pipeline.rollout.episode_key), so every method meets the same initial states.
 
 Output folder (default RUN/eval, or $BRIDGER_RUNS/eval-SOURCE), written atomically:
-    episodes.parquet   one row an episode: task, method, source, interpolant, steps, seed,
+    episodes.parquet   one row an episode: task, method, source, interpolant, coupling (a
+                       BRIDGeR run's --coupling, "" otherwise), steps, seed,
                        episode, success, subtasks, return, length, roughness, time_per_chunk_ms
     summary.json       per K: success (or sub-tasks) mean ± std over seeds (std with ddof 0,
                        of the per-seed means), mean return and roughness
@@ -71,6 +72,10 @@ class EvalConfig:
     pred_horizon: int | None = None
     action_horizon: int | None = None
     overwrite: bool = False
+    # replace an evaluation of this kind whose manifest is not current (its source code or
+    # weights changed) instead of refusing; a current one is still kept. The demo's own stages
+    # pass it: a stale stage of the pipeline is redone, as a stale training run is.
+    replace_stale: bool = False
     torch_threads: int | None = None              # default on CPU: 1 (see `run`)
     grasps: int = 100                             # task grasp: grasps per object and seed
     splits: tuple[str, ...] = ("test", "unseen")  # task grasp: object splits (stages/grasp.py)
@@ -99,6 +104,7 @@ class Target:
     inputs: dict = field(default_factory=dict)
     data_kind: str | None = None                  # "human" | "rollout" | ... of the training data
     dataset: str | None = None
+    coupling: str = ""                            # a BRIDGeR run's training pairs (independent | ot | posterior)
 
 
 # --- resolving the target ------------------------------------------------------------------
@@ -242,7 +248,8 @@ def _resolve_run(cfg: EvalConfig, folder: Path, device: torch.device) -> Target:
     inputs.update(source_inputs(ref, source))           # the source's code and weights: a0 comes from it
     return Target("run", task, method, ref, policy.cfg.interpolant_label, window, loaded.normalizer,
                   cfg.steps, run_dir=folder, policy=policy, source=source, inputs=inputs,
-                  data_kind=conf.get("data_kind") or data_kind(meta), dataset=conf.get("dataset"))
+                  data_kind=conf.get("data_kind") or data_kind(meta), dataset=conf.get("dataset"),
+                  coupling=(conf.get("coupling") or "independent") if method == "bridger" else "")
 
 
 def out_folder(cfg: EvalConfig) -> Path:
@@ -353,7 +360,7 @@ def _run(cfg: EvalConfig, device: torch.device, progress, t_start: float) -> Pat
                          f"--sampler chooses a BRIDGeR run's")
     final = out_folder(cfg)
     # grasps/splits: task grasp only (stages/grasp.py); env_workers changes where, not what
-    ignored = ("overwrite", "grasps", "splits", "env_workers")
+    ignored = ("overwrite", "replace_stale", "grasps", "splits", "env_workers")
     resolved = {**{k: v for k, v in asdict(cfg).items() if k not in ignored}, "steps": list(target.steps),
                 "device": str(device), "window": asdict(target.window), "method": target.method,
                 "source": target.source_ref}
@@ -369,7 +376,7 @@ def _run(cfg: EvalConfig, device: torch.device, progress, t_start: float) -> Pat
         if progress is not None:
             progress(res, counts["done"], total, counts["succ"])
 
-    with output_lock(final), atomic_dir(final, overwrite=cfg.overwrite, kinds="evaluate") as tmp:
+    with output_lock(final), atomic_dir(final, overwrite=cfg.overwrite or cfg.replace_stale, kinds="evaluate") as tmp:
         try:
             rrd, n_rrd = tmp / "rollouts.rrd" if cfg.rerun else None, min(cfg.rerun_episodes, cfg.episodes)
             if cfg.env_workers > 1:
@@ -384,6 +391,7 @@ def _run(cfg: EvalConfig, device: torch.device, progress, t_start: float) -> Pat
         summary = {
             "task": task.name, "method": target.method, "source": target.source_ref,
             "source_kind": source_kind(target.source_ref), "interpolant": target.interpolant,
+            "coupling": target.coupling,
             "target": str(target.run_dir or target.source_ref), "kind": target.kind,
             "metric": metric, "episodes": cfg.episodes, "seeds": list(cfg.seeds),
             "window": asdict(target.window), "dataset": target.dataset, "data_kind": target.data_kind,

@@ -189,11 +189,11 @@ def _check(cfg) -> tuple[str, ...]:
     return splits
 
 
-def evaluate(cfg, progress=None, replace_stale: bool = False) -> Path:
+def evaluate(cfg, progress=None) -> Path:
     """The grasp evaluation of `cfg` (a stages.evaluate.EvalConfig); returns the folder.
     progress(done, total, successes_so_far_fraction) after each object batch. An existing
     folder is kept when its manifest is current; otherwise it needs cfg.overwrite, or
-    `replace_stale` (the grasp study replaces its own stale evaluations)."""
+    cfg.replace_stale (the grasp study replaces its own stale evaluations)."""
     t_start = time.perf_counter()
     splits = _check(cfg)
     if not cfg.steps:
@@ -220,7 +220,7 @@ def evaluate(cfg, progress=None, replace_stale: bool = False) -> Path:
         raise StageError(str(exc)) from None
     total, done = len(target.steps) * len(cfg.seeds) * len(objects), 0
     rows = []
-    with output_lock(final), atomic_dir(final, overwrite=cfg.overwrite or replace_stale, kinds="evaluate") as tmp:
+    with output_lock(final), atomic_dir(final, overwrite=cfg.overwrite or cfg.replace_stale, kinds="evaluate") as tmp:
         rrd = GraspRrd(tmp / RRD_FILE) if cfg.rerun else None
         try:
             if rrd is not None:

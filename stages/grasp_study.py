@@ -229,12 +229,12 @@ def run(cfg: GraspStudyConfig, log: Log | None = None) -> GraspStudyResult:
                           device=cfg.device, overwrite=cfg.overwrite, dataset=DATASET)
             for m in MODELS:
                 t = time.perf_counter()
-                folders.append(grasp_evaluate(ev.EvalConfig(target=m.name, **common), replace_stale=True))
+                folders.append(grasp_evaluate(ev.EvalConfig(target=m.name, replace_stale=True, **common)))
                 log(f"evaluate: {m.name} ({time.perf_counter() - t:.0f} s)")
             for src in BARE:
                 ref = f"cvae:{CVAE}" if src == "cvae" else src
                 folders.append(grasp_evaluate(ev.EvalConfig(target=ref, task="grasp", out=f"eval-grasp-{src}",
-                                                            **{**common, "steps": (0,)}), replace_stale=True))
+                                                            **{**common, "steps": (0,)}, replace_stale=True)))
             from stages import report  # noqa: PLC0415
             rep = report.run(report.ReportConfig(inputs=tuple(str(f) for f in folders), out=str(out / "report"),
                                                  overwrite=True))     # the study's own report, redone

@@ -505,3 +505,29 @@ def test_report_numbers_do_not_depend_on_row_order():
         shuffled = df.sample(fraction=1.0, shuffle=True, seed=int(rng.integers(1 << 30)))
         assert cell_stats(shuffled) == cell_stats(df)
         assert cells(shuffled).sort("steps").equals(cells(df).sort("steps"))
+
+
+def test_a_stale_evaluation_is_replaced_only_when_asked(workdirs):
+    """An evaluation whose source code changed (here: the hash its manifest recorded) is
+    refused without --overwrite, and redone with replace_stale (what the demo and the grasp
+    study pass for their own stages); a current one is kept either way."""
+    from stages import evaluate as ev
+    from stages.common import StageError
+
+    cfg = ev.EvalConfig(target="heuristic", task="adroit-door", steps=(0,), episodes=1, seeds=(0,), envs=1,
+                        out=str(workdirs[1] / "heur"))
+    folder = ev.run(cfg)
+    path = folder / "manifest.json"
+    text = path.read_text()
+    first = json.loads(text)
+    assert ev.run(ev.EvalConfig(**{**cfg.__dict__, "replace_stale": True})) == folder
+    assert path.read_text() == text                                          # current: kept (wall_s too)
+    stale = dict(first)
+    stale["inputs"] = {**first["inputs"], "source_code/heuristic.py": {
+        **first["inputs"]["source_code/heuristic.py"], "sha256": "0" * 64}}
+    path.write_text(json.dumps(stale))
+    with pytest.raises(StageError, match="already exists"):
+        ev.run(cfg)
+    ev.run(ev.EvalConfig(**{**cfg.__dict__, "replace_stale": True}))
+    redone = json.loads(path.read_text())
+    assert redone["inputs"]["source_code/heuristic.py"] == first["inputs"]["source_code/heuristic.py"]
