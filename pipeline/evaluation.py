@@ -15,16 +15,17 @@ import polars as pl
 
 from pipeline.rollout import EpisodeResult, episode_key, policy_chunk_fn, rollout, source_chunk_fn
 
-COLUMNS = ("task", "method", "source", "interpolant", "steps", "seed", "episode", "success", "subtasks",
+COLUMNS = ("task", "method", "source", "interpolant", "coupling", "steps", "seed", "episode", "success", "subtasks",
            "return", "length", "roughness", "time_per_chunk_ms")
-SCHEMA = {"task": pl.Utf8, "method": pl.Utf8, "source": pl.Utf8, "interpolant": pl.Utf8, "steps": pl.Int64,
-           "seed": pl.Int64, "episode": pl.Int64, "success": pl.Boolean, "subtasks": pl.Int64,
+SCHEMA = {"task": pl.Utf8, "method": pl.Utf8, "source": pl.Utf8, "interpolant": pl.Utf8, "coupling": pl.Utf8,
+           "steps": pl.Int64, "seed": pl.Int64, "episode": pl.Int64, "success": pl.Boolean, "subtasks": pl.Int64,
            "return": pl.Float64, "length": pl.Int64, "roughness": pl.Float64, "time_per_chunk_ms": pl.Float64}
 assert tuple(SCHEMA) == COLUMNS
 
 
 def _row(target, k: int, seed: int, episode: int, r: EpisodeResult) -> tuple:
-    return (target.task.name, target.method, target.source_ref, target.interpolant, int(k), int(seed), int(episode),
+    return (target.task.name, target.method, target.source_ref, target.interpolant,
+            getattr(target, "coupling", ""), int(k), int(seed), int(episode),
             bool(r.success), int(r.subtasks), float(r.ret), int(r.length), float(r.roughness),
             float(r.time_per_chunk_ms))
 

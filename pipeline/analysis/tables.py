@@ -71,6 +71,7 @@ PAPER_KITCHEN_LARGE: dict[tuple[str, str, str], dict[int, tuple[float, float]]] 
 _METHOD_ORDER = {"bridger": 0, "residual": 1, "ddim": 2, "source": 3}
 _SOURCE_ORDER = {"cvae": 0, "heuristic": 1, "gaussian": 2}
 _METHOD_LABEL = {"bridger": "BRIDGeR", "residual": "Residual", "ddim": "DDIM", "source": "Source"}
+_COUPLING_LABEL = {"ot": "OT coupling", "posterior": "posterior coupling"}
 _SOURCE_LABEL = {"cvae": "CVAE", "heuristic": "Heuristic", "gaussian": "Gaussian", "dapg": "DAPG"}
 
 
@@ -90,7 +91,11 @@ def load(folders) -> tuple[pl.DataFrame, list[dict]]:
         if "subtasks" not in df.columns:
             df = df.with_columns(pl.col("success").cast(pl.Int64).alias("subtasks"))
         kinds = {ref: source_kind(ref) for ref in df["source"].unique().to_list()}
-        df = df.with_columns(pl.col("source").replace_strict(kinds, return_dtype=pl.Utf8).alias("source_kind"),
+        kind = pl.col("source").replace_strict(kinds, return_dtype=pl.Utf8)
+        if "coupling" in df.columns:   # a coupling other than independent is its own column: "cvae+posterior"
+            other = ~pl.col("coupling").fill_null("").is_in(["", "independent"])
+            kind = pl.when(other).then(kind + "+" + pl.col("coupling")).otherwise(kind)
+        df = df.with_columns(kind.alias("source_kind"),
                              pl.lit(summary.get("data_kind") or "").alias("data_kind"),
                              pl.lit(summary.get("metric") or "success").alias("metric"),
                              pl.lit(str(folder)).alias("eval"))
@@ -120,9 +125,18 @@ Column = tuple[str, str, str]  # (method, source kind, interpolant)
 
 
 def source_label(kind: str) -> str:
-    """"cvae" -> "CVAE"; "heuristic+noise=1" -> "Heuristic + noise 1" (a degraded source)."""
+    """"cvae" -> "CVAE"; "heuristic+noise=1" -> "Heuristic + noise 1" (a degraded source);
+    "cvae+noise=1+posterior" -> "CVAE + noise 1, posterior coupling" (load: a coupling)."""
     base, *mods = kind.split("+")
-    return " + ".join([_SOURCE_LABEL.get(base, base), *(m.replace("=", " ") for m in mods)])
+    coupling = [m for m in mods if m in _COUPLING_LABEL]
+    text = " + ".join([_SOURCE_LABEL.get(base, base), *(m.replace("=", " ") for m in mods if m not in coupling)])
+    return text + "".join(f", {_COUPLING_LABEL[m]}" for m in coupling)
+
+
+def source_base(kind: str) -> str:
+    """The source kind less a coupling: "cvae+noise=1+posterior" -> "cvae+noise=1" (whose bare
+    evaluation is the column's K = 0)."""
+    return "+".join(p for p in kind.split("+") if p not in _COUPLING_LABEL)
 
 
 def column_label(col: Column) -> str:
@@ -148,7 +162,7 @@ def task_grid(c: pl.DataFrame, task: str) -> tuple[list[Column], list[int], dict
     grid = {((r["method"], r["source_kind"], r["interpolant"]), r["steps"]): (r["mean"], r["std"], r["seeds"])
             for r in refined}
     for r in bare:
-        homes = [col for col in columns if col[1] == r["source_kind"]]
+        homes = [col for col in columns if source_base(col[1]) == r["source_kind"]]
         if not homes:
             homes = [("source", r["source_kind"], "")]
             columns.append(homes[0])
