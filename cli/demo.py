@@ -70,20 +70,23 @@ def demo(
                                                     "residual-cvae, ddim [default: the setting's all]"),
     executor: str = typer.Option("local", help="where trainings and evaluations run: local (worker processes) | "
                                                "ray (Ray tasks; RAY_ADDRESS selects a cluster)"),
-    train_seeds: str = typer.Option("0", help="train every model once per seed, comma list (the paper: 0,1,2); "
-                                              "the tables' ± is then over training and evaluation seeds"),
+    train_seeds: Optional[str] = typer.Option(None, help="train every model once per seed, comma list (the paper: "
+                                                         "0,1,2); cells pool the runs and their standard errors "
+                                                         "include the spread between them [default: the budget's: "
+                                                         "0,1,2 for the door demo's default, else 0]"),
     overwrite: bool = typer.Option(False, help="redo every stage even where its manifest is current"),
 ) -> None:
-    """Collect demonstrations, fit the CVAE, train BRIDGeR (CVAE, heuristic, Gaussian) and
-    DDIM, evaluate at each K and report, on AdroitHandDoor-v1. Each stage is skipped when its
-    manifest is current."""
+    """Collect demonstrations, fit the CVAE, train BRIDGeR and DDIM (the default budget: from
+    the CVAE + noise, three training seeds each; --models adds the heuristic, the Gaussian and
+    couplings), evaluate at each K and report, on AdroitHandDoor-v1. Each stage is skipped
+    when its manifest is current."""
     from stages import demo as stage  # noqa: PLC0415
 
     cfg = stage.DemoConfig(out=out, budget=budget, setting=setting, demos=demos, policies=policies,
                            tasks=tuple(t.strip() for t in tasks.split(",") if t.strip()), sampler=sampler,
                            velocity=velocity, prediction=prediction, gamma_scale=gamma_scale, eps_scale=eps_scale,
                            device=device, threads=threads, workers=workers, data_size=data_size, executor=executor,
-                           train_seeds=_ints("--train-seeds", train_seeds),
+                           train_seeds=None if train_seeds is None else _ints("--train-seeds", train_seeds),
                            steps=None if steps is None else _ints("--steps", steps),
                            models=None if models is None else tuple(m.strip() for m in models.split(",") if m.strip()),
                            overwrite=overwrite)

@@ -57,6 +57,11 @@ class Budget:
     lr: float = 1e-3
     rerun_episodes: int = 2
     max_tries_factor: int = 3
+    # every model trained once per seed; with as many training seeds as evaluation seeds, the
+    # run of the i-th training seed is evaluated on the i-th evaluation seed only (see
+    # eval_seeds_of), so a cell still holds len(seeds) x episodes episodes
+    train_seeds: tuple[int, ...] = (0,)
+    models: tuple[str, ...] | None = None  # the columns run unless --models names others (Model.key); None: all
 
 
 # The default network and budget for every setting (README, "Baselines that train"): a
@@ -72,8 +77,13 @@ def paper_budget(demos: int) -> Budget:
                   cvae_hidden=1024, lr=1e-4)
 
 
+# The demo answers the paper's question with the spread over training runs in its standard
+# errors: three training seeds of the two columns the question needs (BRIDGeR from the
+# informative source, DDIM) at the full per-model budget. Twelve trainings (all four columns)
+# do not fit its 15 minutes on 2 cores, and a quarter of the steps each cost DDIM most of its
+# K = 1 and 2 success (README, "Main job"); --models adds the other columns.
 DEFAULT_SCRIPTED = Budget(demos=100, cvae_steps=6000, steps=(1, 2, 5, 10), episodes=20, seeds=(0, 1, 2), envs=20,
-                          **DEFAULT_NET)
+                          train_seeds=(0, 1, 2), models=("bridger-power-cvae-noise1", "ddim"), **DEFAULT_NET)
 
 BUDGETS: dict[str, dict[str, Budget]] = {
     "door-scripted": {
@@ -116,14 +126,17 @@ class Model:
     method: str                             # bridger | residual | ddim
     source: str | None                      # cvae | heuristic | gaussian [+noise=S] | None (ddim)
     interpolant: str = "power"              # bridger: power (m = 3) | linear
+    coupling: str = "independent"           # bridger: --coupling (pipeline/bridge/couplings.py)
 
     @property
     def key(self) -> str:
-        """The column's name without a prefix: "bridger-power-cvae", "residual-cvae", "ddim"."""
+        """The column's name without a prefix: "bridger-power-cvae", "residual-cvae", "ddim",
+        "bridger-power-cvae-noise1-posterior" (a coupling other than independent)."""
         if self.method == "ddim":
             return "ddim"
         interp = f"-{self.interpolant}" if self.method == "bridger" else ""
-        return f"{self.method}{interp}-{slug(self.source)}"
+        coupling = "" if self.coupling == "independent" else f"-{self.coupling}"
+        return f"{self.method}{interp}-{slug(self.source)}{coupling}"
 
     def name(self, prefix: str) -> str:
         return f"{prefix}-{self.key}"
@@ -165,6 +178,13 @@ MODELS = {
     "kitchen": (Model("bridger", "cvae"), Model("bridger", "cvae", "linear"), Model("bridger", "gaussian"),
                 Model("residual", "cvae"), Model("ddim", None)),
 }
+# columns a setting can run when --models names them, beside MODELS (its full table)
+EXTRA_MODELS = {
+    "door-scripted": (Model("bridger", "cvae" + SPREAD, coupling="posterior"),
+                      Model("bridger", "cvae" + SPREAD, coupling="ot")),
+    **{setting: (Model("bridger", "cvae", coupling="posterior"), Model("bridger", "cvae", coupling="ot"))
+       for setting in ("door-human", "adroit-expert", "kitchen")},
+}
 BARE_SOURCES = {setting: ("cvae", "heuristic", "gaussian") for setting in SETTINGS}
 BARE_SOURCES["kitchen"] = ("cvae", "gaussian")
 BARE_SOURCES["door-scripted"] += ("cvae" + SPREAD, "heuristic" + SPREAD)
@@ -179,12 +199,16 @@ def is_heuristic(source: str | None) -> bool:
     return source is not None and source.partition("+")[0] == "heuristic"
 
 
-def select_models(setting: str, task: str, keys: tuple[str, ...] | None) -> tuple[Model, ...]:
-    """The setting's columns for `task`, only those named by `keys` (Model.key) when given."""
+def select_models(setting: str, task: str, keys: tuple[str, ...] | None,
+                  default: tuple[str, ...] | None = None) -> tuple[Model, ...]:
+    """The setting's columns for `task`, only those named by `keys` (Model.key) when given,
+    else those named by `default` (the budget's), else all of them."""
     models = models_for(setting, task)
+    keys = keys if keys is not None else default
     if keys is None:
         return models
-    known = {m.key for m in MODELS[setting]}
+    models += tuple(m for m in EXTRA_MODELS.get(setting, ()) if not is_heuristic(m.source) or task in HEURISTIC_TASKS)
+    known = {m.key for m in MODELS[setting] + EXTRA_MODELS.get(setting, ())}
     bad = [k for k in keys if k not in known]
     if bad or not keys:
         raise SettingError(f"--models: {bad[0] if bad else 'none given'}; {setting} has {', '.join(sorted(known))}")

@@ -82,9 +82,10 @@ class DemoConfig:
     executor: str = "local"
     steps: tuple[int, ...] | None = None    # K evaluated [default: the budget's]
     models: tuple[str, ...] | None = None   # which of the setting's columns (Model.key) [default: all]
-    # each model trained once per seed (the paper: 3); the tables' ± is then over (training
-    # run, evaluation seed) pairs. Seed 0 keeps the plain run name, seed t adds "-tT".
-    train_seeds: tuple[int, ...] = (0,)
+    # each model trained once per seed (the paper: 3) [default: the budget's]; cells pool the
+    # runs (eval_seeds_of: which evaluation seeds each run meets). Seed 0 keeps the plain run
+    # name, seed t adds "-tT".
+    train_seeds: tuple[int, ...] | None = None
     overwrite: bool = False
 
 
@@ -132,7 +133,21 @@ def windows_of(cfg: DemoConfig) -> int | None:
 
 
 def models_of(cfg: DemoConfig, task: str) -> tuple[Model, ...]:
-    return select_models(cfg.setting, task, cfg.models)
+    return select_models(cfg.setting, task, cfg.models, budget_of(cfg).models)
+
+
+def train_seeds_of(cfg: DemoConfig) -> tuple[int, ...]:
+    return tuple(cfg.train_seeds) if cfg.train_seeds is not None else budget_of(cfg).train_seeds
+
+
+def eval_seeds_of(seeds: tuple[int, ...], train_seeds: tuple[int, ...], ts: int) -> tuple[int, ...]:
+    """The evaluation seeds the run of training seed `ts` meets. With R training seeds and at
+    least R evaluation seeds, the i-th run takes every R-th of them from the i-th on (R = 3 and
+    seeds 0, 1, 2: run i meets seed i's 20 initial states), so a cell holds the episodes of one
+    run's evaluation, the same initial states as with one training seed, and evaluation costs
+    what it did; with more training seeds than evaluation seeds every run meets all of them."""
+    r = len(train_seeds)
+    return tuple(seeds) if r > len(seeds) else tuple(seeds[train_seeds.index(ts)::r])
 
 
 def data_prefix_of(cfg: DemoConfig) -> str:
@@ -178,7 +193,7 @@ def train_config(m: Model, dataset: str, cvae_run: str, name: str, b: Budget, cf
         prediction=cfg.prediction, net=b.net,
         down_dims=b.down_dims, hidden=b.hidden, depth=b.depth, obs_horizon=b.obs_horizon,
         pred_horizon=b.pred_horizon, action_horizon=b.action_horizon, steps=b.train_steps,
-        batch_size=b.batch_size, lr=b.lr, windows=windows_of(cfg),
+        batch_size=b.batch_size, lr=b.lr, windows=windows_of(cfg), coupling=m.coupling,
         warmup_steps=b.warmup_steps, seed=seed, log_every=max(1, min(10, b.train_steps // 10)),
         checkpoint_every=max(b.train_steps, 1), device=cfg.device, threads=cfg.threads, out=name)
 
@@ -216,15 +231,16 @@ def _run(cfg: DemoConfig, log: Log | None, start: Start | None) -> DemoResult:
     evals, params, runs_all = [], {}, {}
     metas: dict[str, tuple[dict, Path, dict]] = {}
     common = dict(episodes=b.episodes, seeds=b.seeds, envs=min(b.envs, b.episodes), device=cfg.device,
-                  overwrite=cfg.overwrite)
+                  overwrite=cfg.overwrite, replace_stale=True)
     workers = cfg.workers if cfg.workers is not None else default_workers(cfg.threads or 1)
     if workers < 1:
         raise StageError(f"--workers {workers}: must be at least 1")
     tasks = tasks_of(cfg)
     windows = windows_of(cfg)
-    if not cfg.train_seeds or len(set(cfg.train_seeds)) != len(cfg.train_seeds) or min(cfg.train_seeds) < 0 \
-            or max(cfg.train_seeds) > 2 ** 63 - 1:
-        raise StageError(f"--train-seeds {','.join(map(str, cfg.train_seeds))}: expected distinct seeds in "
+    train_seeds = train_seeds_of(cfg)
+    if not train_seeds or len(set(train_seeds)) != len(train_seeds) or min(train_seeds) < 0 \
+            or max(train_seeds) > 2 ** 63 - 1:
+        raise StageError(f"--train-seeds {','.join(map(str, train_seeds))}: expected distinct seeds in "
                          f"[0, {2 ** 63 - 1}]")
     if cfg.executor not in EXECUTORS:
         raise StageError(f"--executor {cfg.executor!r}: expected one of {', '.join(EXECUTORS)}")
@@ -254,7 +270,7 @@ def _run(cfg: DemoConfig, log: Log | None, start: Start | None) -> DemoResult:
         runs = {}
         todo = []
         for m in models_of(cfg, task):
-            for ts in cfg.train_seeds:             # training seed 0 keeps the run's plain name
+            for ts in train_seeds:                 # training seed 0 keeps the run's plain name
                 name = m.name(tprefix) + (f"-t{ts}" if ts else "")
                 tcfg = train_config(m, dataset.name, cvae_name, name, b, cfg, seed=ts)
                 label = f"train {name}"
@@ -273,8 +289,9 @@ def _run(cfg: DemoConfig, log: Log | None, start: Start | None) -> DemoResult:
         for folder in runs.values():
             params[folder.name] = json.loads((folder / "manifest.json").read_text())["figures"]["params"]
         runs_all[task] = runs
-        ecfgs = {f"evaluate {folder.name}": evaluate_stage.EvalConfig(target=str(folder), steps=b.steps, **common)
-                 for folder in runs.values()}
+        ecfgs = {f"evaluate {folder.name}": evaluate_stage.EvalConfig(
+                     target=str(folder), steps=b.steps, **{**common, "seeds": eval_seeds_of(b.seeds, train_seeds, ts)})
+                 for (_, ts), folder in runs.items()}
         for src in BARE_SOURCES[cfg.setting]:
             if is_heuristic(src) and task not in HEURISTIC_TASKS:
                 continue
@@ -293,11 +310,11 @@ def _run(cfg: DemoConfig, log: Log | None, start: Start | None) -> DemoResult:
                                      # same runs folder records another run, not a clash at the end
                                      rerun_episodes=b.rerun_episodes, out=f"{Path(rerun_run).name}-rerun",
                                      device=cfg.device,
-                                     overwrite=cfg.overwrite)
+                                     overwrite=cfg.overwrite, replace_stale=True)
     rerun_folder = jobs.evaluate_all({"evaluate --rerun": rcfg}, 1, skipped, walls, log, start)[0]
     # 5. report
     inputs = {f"eval{i}": f / "episodes.parquet" for i, f in enumerate(evals)}
-    config = {**asdict(cfg), "budget_values": asdict(b), "out": str(out)}
+    config = {**asdict(cfg), "train_seeds": list(train_seeds), "budget_values": asdict(b), "out": str(out)}
     config.pop("overwrite")
     config.pop("workers")          # how many stages ran at once, and where, changes no result
     config.pop("executor")

@@ -291,10 +291,13 @@ def test_tiny_kitchen_demo_reports_subtasks_beside_the_paper(workdirs):
 @pytest.mark.slow
 def test_train_seeds_train_each_model_per_seed_and_pool_them(workdirs):
     """--train-seeds 0,1: every model twice (seed 0 under its plain name, seed 1 as -t1, different
-    weights); a cell pools both runs: its mean is the mean of the (run, evaluation seed) rates."""
+    weights); a cell pools both runs: its mean is the mean of the (run, evaluation seed) rates.
+    A coupling named by --models trains with it (config.json) and is a column of its own."""
     _, runs = workdirs
     out = runs / "ts"
-    res = CliRunner().invoke(load_commands(), ["demo", "--budget", "tiny", "--train-seeds", "0,1", "--out", str(out)])
+    res = CliRunner().invoke(load_commands(), ["demo", "--budget", "tiny", "--train-seeds", "0,1", "--out", str(out),
+                                               "--models", "bridger-power-cvae-noise1,"
+                                               "bridger-power-cvae-noise1-posterior,ddim"])
     assert res.exit_code == 0, res.output
     a, b = (runs / "demo-door-scripted-tiny-ddim", runs / "demo-door-scripted-tiny-ddim-t1")
     assert (a / "model.safetensors").read_bytes() != (b / "model.safetensors").read_bytes()
@@ -304,3 +307,12 @@ def test_train_seeds_train_each_model_per_seed_and_pool_them(workdirs):
     cell = next(c for c in stats["cells"] if c["method"] == "ddim" and c["K"] == 1)
     assert cell["seeds"] == 2 and cell["seed_mean"] == pytest.approx(float(np.mean(sum(rates, []))))
     assert "Training seeds: every model trained with seeds 0, 1" in (out / "report.md").read_text()
+    post = runs / "demo-door-scripted-tiny-bridger-power-cvae-noise1-posterior-t1"
+    assert json.loads((post / "config.json").read_text())["coupling"] == "posterior"
+    assert pl.read_parquet(post / "eval" / "episodes.parquet")["coupling"].unique().to_list() == ["posterior"]
+    plain = pl.read_parquet(runs / "demo-door-scripted-tiny-bridger-power-cvae-noise1" / "eval" / "episodes.parquet")
+    assert plain["coupling"].unique().to_list() == ["independent"]
+    kinds = {c["source"] for c in stats["cells"] if c["method"] == "bridger"}
+    assert kinds == {"cvae+noise=1", "cvae+noise=1+posterior"}
+    assert all(c["runs"] == 2 for c in stats["cells"] if c["method"] != "source")
+    assert "CVAE + noise 1, posterior coupling" in (out / "report" / "table.md").read_text()

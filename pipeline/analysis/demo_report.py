@@ -17,8 +17,10 @@ from pipeline.settings import data_windows
 def cell_stats(df: pl.DataFrame) -> list[dict]:
     """Per (method, source kind, interpolant, K): episodes, successes, the success rate, its
     mean ± std over seeds (ddof 0, as table.md), the standard error over seeds (sample std,
-    ddof 1, / sqrt(n_seeds); None with one seed) and the binomial standard error over all
-    episodes sqrt(p(1 − p) / n)."""
+    ddof 1, / sqrt(n_seeds); None with one seed), the binomial standard error over all
+    episodes sqrt(p(1 − p) / n), and `se`, the one the headline uses (`se_with_runs`).
+
+    A training run is an evaluation folder ("eval"); a column trained with R > 1 seeds has R."""
     out = []
     keys = ["task", "method", "source_kind", "interpolant", "steps"]
     for key, g in sorted(df.group_by(keys), key=lambda x: (*map(str, x[0][:4]), x[0][4])):
@@ -26,16 +28,33 @@ def cell_stats(df: pl.DataFrame) -> list[dict]:
         # differ in the last bit (stats.json must be the same bytes for the same episodes)
         per_seed = (g.group_by(["eval", "seed"]).agg(pl.col("success").cast(pl.Float64).mean().alias("s"))
                     .sort("eval", "seed")["s"].to_numpy())
+        per_run = (g.group_by("eval").agg(pl.col("success").cast(pl.Float64).mean().alias("s"))
+                    .sort("eval")["s"].to_numpy())
         n, succ = g.height, int(g["success"].sum())
         p = succ / n
+        se_binomial = math.sqrt(p * (1 - p) / n)
+        se_runs = float(per_run.std(ddof=1) / math.sqrt(len(per_run))) if len(per_run) > 1 else None
         out.append({
             "task": key[0], "method": key[1], "source": key[2], "interpolant": key[3], "K": int(key[4]),
             "episodes": n, "successes": succ, "rate": p, "seeds": len(per_seed),
             "seed_mean": float(per_seed.mean()), "seed_std": float(per_seed.std()),
             "se_seeds": float(per_seed.std(ddof=1) / math.sqrt(len(per_seed))) if len(per_seed) > 1 else None,
-            "se_binomial": math.sqrt(p * (1 - p) / n),
+            "se_binomial": se_binomial, "runs": len(per_run), "run_rates": [float(r) for r in per_run],
+            "se_runs": se_runs, "se": se_with_runs(se_binomial, se_runs),
         })
     return out
+
+
+def se_with_runs(se_binomial: float, se_runs: float | None) -> float:
+    """The standard error of a cell pooled over R training runs of m episodes each: the
+    binomial variance of the episodes plus the variance between the runs' true rates,
+    Var = p(1 − p)/(R·m) + max(0, s² − p(1 − p)/m)/R, with s² the sample variance (ddof 1) of
+    the R runs' rates; that is max(s²/R, p(1 − p)/(R·m)), so never below the binomial one.
+    s²/R alone estimates the same variance (it holds the between-run and within-run parts)
+    but with R = 3 it has 2 degrees of freedom and can fall far below the episodes' own
+    spread; the binomial floor keeps the "beat" test from trusting such a draw. One run:
+    the binomial standard error."""
+    return se_binomial if se_runs is None else max(se_runs, se_binomial)
 
 
 def _label(method: str, source: str, interpolant: str) -> str:
@@ -49,8 +68,9 @@ def _outcome(row: dict) -> str:
 def headline(stats: list[dict], ks: tuple[int, ...]) -> tuple[str, list[dict]]:
     """BRIDGeR (power-3) from CVAE / heuristic against DDIM at every evaluated K <= 5, in numbers.
 
-    "Beat" = a higher success rate by more than two binomial standard errors of the difference,
-    sqrt(se_b² + se_d²)."""
+    "Beat" = a higher success rate by more than two standard errors of the difference,
+    sqrt(se_b² + se_d²), each cell's `se` (the spread between training runs included where a
+    column has several)."""
     by = {(s["task"], s["method"], s["source"], s["interpolant"], s["K"]): s for s in stats}
     tasks = sorted({s["task"] for s in stats})
     rows = []
@@ -64,12 +84,12 @@ def headline(stats: list[dict], ks: tuple[int, ...]) -> tuple[str, list[dict]]:
                 if ddim is None or br is None:
                     continue
                 diff = br["rate"] - ddim["rate"]
-                se = math.sqrt(br["se_binomial"] ** 2 + ddim["se_binomial"] ** 2)
+                se = math.sqrt(br["se"] ** 2 + ddim["se"] ** 2)
                 rows.append({"task": task, "source": src, "K": k, "bridger": br["rate"], "ddim": ddim["rate"],
                              "diff": diff,
                              "counts": f"{br['successes']}/{br['episodes']} vs {ddim['successes']}/{ddim['episodes']}",
                              "se_diff": se, "beat": diff > 2 * se, "lost": diff < -2 * se,
-                             "episodes": br["episodes"]})
+                             "episodes": br["episodes"], "runs": min(br["runs"], ddim["runs"])})
     if not rows:
         return "No K <= 5 was evaluated, so BRIDGeR and DDIM are not compared at K <= 5 here.", rows
     beat = [r for r in rows if r["beat"]]
@@ -96,8 +116,38 @@ def headline(stats: list[dict], ks: tuple[int, ...]) -> tuple[str, list[dict]]:
     if max(max(r["bridger"], r["ddim"]) for r in rows) < 0.2:
         caveat = (" Every rate compared is below 0.2, and a binomial standard error is 0 at a rate of 0, so "
                   "this is weak evidence either way: the policies are far from trained at this budget.")
-    return (f"{verdict} (\"beat\" = higher success by more than 2 binomial standard errors of the difference, "
-            f"{n} episodes a cell): {detail}.{caveat}"), rows
+    runs = rows[0]["runs"]
+    what = (f"{n} episodes a cell from {runs} training runs; each cell's standard error includes the spread "
+            f"between its runs" if runs > 1 else f"{n} episodes a cell, one training run: binomial standard errors")
+    return (f"{verdict} (\"beat\" = higher success by more than 2 standard errors of the difference; "
+            f"{what}): {detail}.{caveat}"), rows
+
+
+def _cell_label(s: dict) -> str:
+    return ("Source / " + source_label(s["source"])) if s["method"] == "source" \
+        else _label(s["method"], s["source"], s["interpolant"])
+
+
+def _se_table(stats: list[dict]) -> list[str]:
+    """Per task: rows K, columns as in stats, cells "rate ± SE [successes/episodes]" (the SE
+    the headline uses: training-run spread included)."""
+    out = []
+    for task in sorted({s["task"] for s in stats}):
+        cells = [s for s in stats if s["task"] == task]
+        cols = list(dict.fromkeys(_cell_label(s) for s in cells))
+        ks = sorted({s["K"] for s in cells})
+        grid = {(_cell_label(s), s["K"]): s for s in cells}
+        runs = max(s["runs"] for s in cells)
+        out += [f"## Success rate ± standard error ({task})", "",
+                f"Over all episodes of the cell ({runs} training run(s) a column; K = 0: the bare source, "
+                "one evaluation); ± is SE below.", "",
+                "| K | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
+        for k in ks:
+            row = [(f"{c['rate']:.2f} ± {c['se']:.2f} [{c['successes']}/{c['episodes']}]"
+                    if (c := grid.get((col, k))) else "—") for col in cols]
+            out.append(f"| {k} | " + " | ".join(row) + " |")
+        out.append("")
+    return out
 
 
 def write_report(folder: Path, cfg, b, df: pl.DataFrame, stats: list[dict], table_md: str,
@@ -109,18 +159,24 @@ def write_report(folder: Path, cfg, b, df: pl.DataFrame, stats: list[dict], tabl
               "(DDIM's K = 0 is the Gaussian). Layout of the paper's Table I (stages.report: report/table.md).",
               "", body.replace("## ", "### "), ""]
     lines += ["![success against K](report/success_vs_steps.png)", "", f"**BRIDGeR vs DDIM at K ≤ 5.** {sentence}", ""]
+    lines += _se_table(stats)
     lines += ["## Standard errors", "",
               "Success rate over all episodes of the cell; SE(seeds) = sample std of the per-seed rates "
               "(ddof 1) / sqrt(seeds); SE(binomial) = sqrt(p(1 − p) / episodes). The table's ± is the "
               "std over seeds (ddof 0), as in the paper.", "",
-              "| task | column | K | episodes | successes | rate | mean ± std (seeds) | SE(seeds) | SE(binomial) |",
-              "|---|---|---|---|---|---|---|---|---|"]
+              "| task | column | K | episodes | successes | rate | mean ± std (seeds) | SE(seeds) | SE(binomial) "
+              "| runs | SE(runs) | SE |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in stats:
-        label = "Source / " + source_label(s["source"]) if s["method"] == "source" \
-            else _label(s["method"], s["source"], s["interpolant"])
+        label = _cell_label(s)
         se_seeds = "n/a (1 seed)" if s["se_seeds"] is None else f"{s['se_seeds']:.3f}"
+        se_runs = "n/a (1 run)" if s["se_runs"] is None else f"{s['se_runs']:.3f}"
         lines.append(f"| {s['task']} | {label} | {s['K']} | {s['episodes']} | {s['successes']} | {s['rate']:.3f} | "
-                     f"{s['seed_mean']:.2f} ± {s['seed_std']:.2f} | {se_seeds} | {s['se_binomial']:.3f} |")
+                     f"{s['seed_mean']:.2f} ± {s['seed_std']:.2f} | {se_seeds} | {s['se_binomial']:.3f} | "
+                     f"{s['runs']} | {se_runs} | {s['se']:.3f} |")
+    lines += ["", "SE(runs) = sample std of the training runs' rates (ddof 1) / sqrt(runs); SE = max(SE(runs), "
+              "SE(binomial)), the binomial variance plus the between-run variance (pipeline/analysis/"
+              "demo_report.py `se_with_runs`).", ""]
     lines += ["", "## How these numbers were made", ""]
     lines += [f"- {line}" for line in facts["lines"]]
     lines += ["", "Every number above was computed in the run that wrote this file, from the "
@@ -166,9 +222,12 @@ def facts(cfg, b, metas: dict[str, tuple[dict, Path, dict]], params: dict,
                               f"{prov.get('policy')} with its own action noise (expert success in them "
                               f"{rate if rate is None else f'{rate:.2f}'}), {data_meta.get('num_steps')} steps, "
                               f"dataset {dataset}.")
-    if len(getattr(cfg, "train_seeds", (0,))) > 1:
-        data_lines.append(f"Training seeds: every model trained with seeds {', '.join(map(str, cfg.train_seeds))}; a "
-                          f"cell's mean ± std is over (training seed, evaluation seed) pairs.")
+    train_seeds = tuple(getattr(cfg, "train_seeds", None) or getattr(b, "train_seeds", (0,)))
+    split = 1 < len(train_seeds) <= len(b.seeds)
+    if len(train_seeds) > 1:
+        data_lines.append(f"Training seeds: every model trained with seeds {', '.join(map(str, train_seeds))}; a "
+                          f"cell's mean ± std is over (training run, evaluation seed) pairs, and its SE includes "
+                          f"the spread between the runs.")
     if cfg.data_size is not None:
         data_lines.append(f"Data size {cfg.data_size}: the CVAE and every model trained on {data_windows(cfg.data_size, cfg.setting)} "
                           f"windows of the data, spread evenly over it (seeded).")
@@ -187,7 +246,10 @@ def facts(cfg, b, metas: dict[str, tuple[dict, Path, dict]], params: dict,
         f"with trailing timesteps.",
         f"Evaluation: K ∈ {{{', '.join(map(str, b.steps))}}}, seeds {', '.join(map(str, b.seeds))} × "
         f"{b.episodes} episodes each (episode e of seed s resets with s·10000 + e, the same initial states for "
-        f"every method); bare sources at K = 0.",
+        f"every method); bare sources at K = 0"
+        + (f"; the run of training seed {train_seeds[0]}, {train_seeds[1]}, ... meets evaluation seeds "
+           f"{b.seeds[0]}, {b.seeds[1]}, ... in turn (every {len(train_seeds)}th), bare sources all of them."
+           if split else "."),
         f"Rerun recording: {rerun_run.name} at K = {rerun_k}, {b.rerun_episodes} episode(s) of seed "
         f"{b.seeds[0]}: {rrd} (open it with `bridger view {rrd}`).",
         f"Wall time of this run: {wall:.0f} s; by stage: "
