@@ -119,14 +119,16 @@ def _identity(folder: Path) -> str:
 
 def dataset_view(folder: Path) -> Path:
     """The dataset's plotted recording, cached in $BRIDGER_RUNS/.views/ under the dataset's
-    identity (its resolved path and its files' sizes and times): two datasets of one name
-    never share a recording, and a changed dataset gets a new one (the old one is removed)."""
-    from pipeline.data.dataset_view import write_dataset_view  # noqa: PLC0415  (rerun: on use)
+    identity (its resolved path and its files' sizes and times) and the recording's
+    LAYOUT_VERSION: two datasets of one name never share a recording, and a changed dataset,
+    or a recording written by an older layout, gets a new one (the old one is removed)."""
+    from pipeline.data.dataset_view import LAYOUT_VERSION, write_dataset_view  # noqa: PLC0415  (rerun: on use)
     from pipeline.viz import rrd_problem  # noqa: PLC0415
 
     views = runs_dir() / ".views"
     where = hashlib.sha256(str(folder.resolve()).encode()).hexdigest()[:8]
-    out = views / f"{folder.name}-{where}-{_identity(folder)}.rrd"
+    key = hashlib.sha256(f"{_identity(folder)}\0layout {LAYOUT_VERSION}".encode()).hexdigest()[:16]
+    out = views / f"{folder.name}-{where}-{key}.rrd"
     if out.is_file() and not rrd_problem(out):
         return out
     try:

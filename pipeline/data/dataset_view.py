@@ -17,8 +17,9 @@ frame of the step under the cursor;
 on two timelines: `frame_index` (the step within its episode: episodes overlay, to compare
 them) and `dataset_time` (a duration: episodes laid end to end one step, 1/fps, apart, the
 MCAP's log time, so scrubbing it walks the whole dataset and each TextLog marks a boundary).
-A blueprint opens with observation, action and reward/success plots on `dataset_time`
-(and an image view per camera).
+A blueprint opens with observation, action and reward/success plots on `dataset_time`, a
+log of the episodes' starts (each panel lists its entities episode by episode) and an image
+view per camera.
 """
 from __future__ import annotations
 
@@ -31,6 +32,10 @@ from pipeline.data.dataset import load_meta, load_steps
 from pipeline.data.extras import read_frames
 from pipeline.data.mcap_io import read_episode_seeds
 
+# part of the cached recording's key ($BRIDGER_RUNS/.views/): bump it when what this writes
+# changes, so a dataset viewed before gets a new recording instead of the stale one
+# (2: the blueprint's panels list each episode's entities; 1's `/episodes/**/observation` showed nothing)
+LAYOUT_VERSION = 2
 FRAME_TIMELINE = "frame_index"
 TIME_TIMELINE = "dataset_time"
 
@@ -38,6 +43,13 @@ TIME_TIMELINE = "dataset_time"
 def _names(meta: dict, key: str, prefix: str, n: int) -> list[str]:
     names = meta.get(key)
     return list(names) if isinstance(names, list) and len(names) == n else [f"{prefix}{i}" for i in range(n)]
+
+
+def _per_episode(episodes: int, *leaves: str) -> list[str]:
+    """A view's contents: each episode's `leaves`, listed. Rerun's entity path filters take
+    `**` only as a path's last part (`/episodes/**` is the subtree; `/episodes/**/action`
+    matches nothing), so "every episode's action" is one rule per episode."""
+    return [f"/episodes/ep{e:03d}/{leaf}" for e in range(episodes) for leaf in leaves]
 
 
 def write_dataset_view(folder: str | Path, path: str | Path, episodes: int | None = None) -> Path:
@@ -89,11 +101,11 @@ def write_dataset_view(folder: str | Path, path: str | Path, episodes: int | Non
             media = f"image/{(meta['cameras'][cam] or {}).get('format', 'jpeg')}"   # jpeg, or png from LeRobot
             rec.send_columns(f"/cameras/{cam}", indexes=[rr.TimeColumn(TIME_TIMELINE, duration=clock)],
                              columns=rr.EncodedImage.columns(blob=frames, media_type=[media] * len(frames)))
-        views = [rrb.TimeSeriesView(name="observation", contents="/episodes/**/observation"),
-                 rrb.TimeSeriesView(name="action", contents="/episodes/**/action"),
-                 rrb.Vertical(rrb.TimeSeriesView(name="reward & success",
-                                                 contents=["/episodes/**/reward", "/episodes/**/success"]),
-                              rrb.TextLogView(name="episodes", contents="/episodes/**/start"))]
+        views = [rrb.TimeSeriesView(name="observation", contents=_per_episode(len(bounds), "observation")),
+                 rrb.TimeSeriesView(name="action", contents=_per_episode(len(bounds), "action")),
+                 rrb.Vertical(rrb.TimeSeriesView(name="reward & success", contents=_per_episode(
+                                  len(bounds), "reward", *(["success"] if meta.get("success_labels") else []))),
+                              rrb.TextLogView(name="episodes", contents=_per_episode(len(bounds), "start")))]
         if cameras:
             views.insert(0, rrb.Vertical(*[rrb.Spatial2DView(name=cam, origin=f"/cameras/{cam}") for cam in cameras]))
         rec.send_blueprint(rrb.Blueprint(rrb.Horizontal(*views), rrb.TimePanel(timeline=TIME_TIMELINE),
