@@ -70,11 +70,11 @@ class Budget:
 # steps took longer than width 128 at 30,000 and succeeded about half as often.
 DEFAULT_NET = dict(net="mlp", hidden=128, depth=3, train_steps=30000, batch_size=64, warmup_steps=200)
 def paper_budget(demos: int) -> Budget:
-    """The paper's scale: its U-Net widths and batch, K = 5, 20, 80, 3 seeds x 100 episodes
-    (hours on a CPU)."""
+    """The paper's scale: its U-Net widths and batch, K = 5, 20, 80, 3 training seeds, each run
+    on one evaluation seed x 100 episodes (days on a CPU)."""
     return Budget(demos=demos, cvae_steps=10000, train_steps=50000, batch_size=256, warmup_steps=500,
                   steps=(5, 20, 80), episodes=100, seeds=(0, 1, 2), envs=25, down_dims=(256, 512, 1024),
-                  cvae_hidden=1024, lr=1e-4)
+                  cvae_hidden=1024, lr=1e-4, train_seeds=(0, 1, 2))
 
 
 # The demo answers the paper's question with the spread over training runs in its standard
@@ -96,7 +96,7 @@ BUDGETS: dict[str, dict[str, Budget]] = {
         "tiny": Budget(demos=2, cvae_steps=20, train_steps=20, batch_size=32, warmup_steps=5, steps=(5, 20),
                        episodes=2, seeds=(0,), envs=2, rerun_episodes=1, net="mlp", hidden=64),
         "default": Budget(demos=25, cvae_steps=3000, steps=(5, 20, 80), episodes=20, seeds=(0, 1, 2), envs=20,
-                          **DEFAULT_NET),
+                          train_seeds=(0, 1, 2), **DEFAULT_NET),
         "paper": paper_budget(demos=25),
     },
     "door-human": {
@@ -104,7 +104,7 @@ BUDGETS: dict[str, dict[str, Budget]] = {
                        episodes=2, seeds=(0,), envs=2, rerun_episodes=1),
         # the scripted default's network and steps, K = 5, 20, 80
         "default": Budget(demos=0, cvae_steps=6000, steps=(5, 20, 80), episodes=20, seeds=(0, 1, 2), envs=20,
-                          **DEFAULT_NET),
+                          train_seeds=(0, 1, 2), **DEFAULT_NET),
         "paper": paper_budget(demos=0),
     },
     # kitchen: `demos` episodes of the scripted Kitchen expert (pipeline/sources/kitchen_scripted.py,
@@ -113,7 +113,7 @@ BUDGETS: dict[str, dict[str, Budget]] = {
         "tiny": Budget(demos=2, cvae_steps=20, train_steps=20, batch_size=32, warmup_steps=5, steps=(5, 20),
                        episodes=2, seeds=(0,), envs=2, rerun_episodes=1, net="mlp", hidden=64),
         "default": Budget(demos=100, cvae_steps=6000, steps=(5, 20, 80), episodes=20, seeds=(0, 1, 2), envs=20,
-                          **DEFAULT_NET),
+                          train_seeds=(0, 1, 2), **DEFAULT_NET),
         "paper": paper_budget(demos=300),
     },
 }
