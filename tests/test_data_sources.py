@@ -126,6 +126,34 @@ def test_minari_ingest_keeps_seeds_labels_and_metadata(tmp_path, workdirs, monke
     assert read_episode_seeds(folder / "episodes.mcap") == [100, 101]
 
 
+@pytest.mark.parametrize("use_package", [True, False])
+def test_minari_64_bit_seeds_come_through_exactly(tmp_path, workdirs, monkeypatch, use_package):
+    """Minari's DataCollector seeds a reset it is given no seed for with secrets.randbits(64)
+    and stores the int as the group's `seed` attribute (h5py makes one above int64 a uint64):
+    such seeds ingest (exit 0) and come back from episodes.mcap exactly, and through a
+    LeRobot export and back."""
+    import pipeline.data.readers as readers
+    from pipeline.data.mcap_io import read_episode_seeds
+    monkeypatch.setattr(readers, "_have_minari", lambda: use_package)
+    seeds = [2 ** 64 - 1, 11393464702352979654, 2 ** 63, 7]
+    data = write_minari(tmp_path / "m", "ns/autoseed-v0", make_episodes([3, 4, 2, 3]))
+    with h5py.File(data / "main_data.hdf5", "a") as f:
+        for i, seed in enumerate(seeds):
+            f[f"episode_{i}"].attrs["seed"] = seed          # as Minari's HDF5 storage writes it
+        assert f["episode_0"].attrs["seed"].dtype == np.uint64 and f["episode_3"].attrs["seed"].dtype == np.int64
+    result = invoke("ingest", f"minari:{data}", "--name", "autoseed")
+    assert result.exit_code == 0, result.output
+    folder = workdirs[0] / "autoseed"
+    assert read_episode_seeds(folder / "episodes.mcap") == seeds
+    assert read_mcap(folder / "episodes.mcap")[0].seeds == seeds
+    assert invoke("datasets", "verify", "autoseed").exit_code == 0
+    out = tmp_path / "lerobot"
+    assert invoke("export", "lerobot", "autoseed", "--out", out).exit_code == 0
+    assert json.loads((out / "meta" / "bridger.json").read_text())["seeds"] == seeds
+    assert invoke("ingest", f"lerobot:{out}", "--name", "autoseed-back").exit_code == 0
+    assert read_episode_seeds(workdirs[0] / "autoseed-back" / "episodes.mcap") == seeds
+
+
 def test_minari_without_success_infos_has_no_labels(tmp_path, workdirs):
     episodes = make_episodes([4])
     data = write_minari(tmp_path / "m", "ns/nolabels-v0", episodes)

@@ -158,7 +158,7 @@ def test_dataset_camera_name_outside_the_set_is_refused(workdirs, tmp_path):
     ("seeds", [1e30, 0, 0, 0], "seeds[0]"),
     ("seeds", [0.5, 0, 0, 0], "seeds[0]"),
     ("seeds", [-1, 0, 0, 0], "seeds[0]"),
-    ("seeds", [2 ** 63, 0, 0, 0], "seeds[0]"),
+    ("seeds", [2 ** 64, 0, 0, 0], "seeds[0]"),
     ("seeds", [True, 0, 0, 0], "seeds[0]"),
     ("seeds", "0,1,2,3", "seeds"),
     ("task", ["a"], "task"),
@@ -269,7 +269,7 @@ def test_d4rl_float_flags_still_read(tmp_path, workdirs):
     assert load_meta(workdirs[0] / "x")["num_episodes"] == 2
 
 
-@pytest.mark.parametrize("seed", [1e30, 0.5, -1, 2 ** 63, "7"], ids=str)
+@pytest.mark.parametrize("seed", [1e30, 0.5, -1, float(2 ** 64), "7"], ids=str)
 @pytest.mark.parametrize("use_package", ["0", "1"])
 def test_minari_bad_seed_is_refused(tmp_path, workdirs, monkeypatch, use_package, seed):
     from pipeline.data import readers
@@ -277,7 +277,7 @@ def test_minari_bad_seed_is_refused(tmp_path, workdirs, monkeypatch, use_package
     monkeypatch.setattr(readers, "_have_minari", lambda: use_package == "1")
     data = write_minari(tmp_path, "ns/seed-v0", make_episodes([4, 5]))
     with h5py.File(data / "main_data.hdf5", "a") as f:
-        f["episode_1"].attrs["seed"] = seed if not isinstance(seed, int) or seed < 2 ** 63 else np.uint64(seed)
+        f["episode_1"].attrs["seed"] = seed      # 2**64 (one past uint64) only fits HDF5 as a float
     fails(workdirs, "ingest", f"minari:{data}", "--name", "x", says="episode_1: seed")
 
 

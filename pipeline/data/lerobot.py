@@ -703,7 +703,7 @@ def read_lerobot(folder: str | Path) -> SourceData:
     (pipeline.envs.camera.is_camera_name), since it names frames/NAME.parquet. Every frame
     is decoded, at most MAX_IMAGE_SIDE a side and of the feature's shape; flag columns are
     bool or 0/1 (NaN is refused, not read as True); bridger.json's fields are type-checked
-    (seeds: integers 0 .. 2**63 - 1). DataError names the file and the problem."""
+    (seeds: integers 0 .. 2**64 - 1). DataError names the file and the problem."""
     folder = Path(folder)
     if not folder.is_dir():
         raise DataError(f"{folder}: no such folder (lerobot: takes a LeRobot dataset folder)")

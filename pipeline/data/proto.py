@@ -7,7 +7,8 @@ reflection.
   bridger.Observation  /observation  episode_index, frame_index, values (obs_dim floats)
   bridger.Action       /action       episode_index, frame_index, values (action_dim floats)
   bridger.StepResult   /step         episode_index, frame_index, reward, terminated, truncated, success
-  bridger.EpisodeStart /episode      episode_index, num_steps, seed, has_seed
+  bridger.EpisodeStart /episode      episode_index, num_steps, seed (uint64: 0 .. 2**64 - 1,
+                                     as Minari's 64-bit auto-seeds need), has_seed
   bridger.InitialState /episode/initial_state   episode_index, keys, sizes, values: the
                        state the episode started from, key i's sizes[i] values in order
 """
@@ -33,7 +34,7 @@ MESSAGES: dict[str, list[tuple[str, str, bool]]] = {
                    ("reward", "double", False), ("terminated", "bool", False),
                    ("truncated", "bool", False), ("success", "bool", False)],
     "EpisodeStart": [("episode_index", "uint32", False), ("num_steps", "uint32", False),
-                     ("seed", "int64", False), ("has_seed", "bool", False)],
+                     ("seed", "uint64", False), ("has_seed", "bool", False)],
     "InitialState": [("episode_index", "uint32", False), ("keys", "string", True),
                      ("sizes", "uint32", True), ("values", "double", True)],
 }

@@ -31,12 +31,14 @@ class SourceData:
     info: dict = field(default_factory=dict)
 
 
-SEED_MAX = 2 ** 63 - 1     # episodes.mcap stores a reset seed as int64; env seeds are >= 0
+# episodes.mcap stores a reset seed as uint64: env seeds are >= 0, and Minari's DataCollector
+# seeds each reset it is not given a seed for with secrets.randbits(64), above int64's range
+SEED_MAX = 2 ** 64 - 1
 
 
 def check_seed(value, where: str) -> int | None:
     """A reset seed read from a file as an int: None stays None; an integer (or a float of
-    integer value) in 0 .. 2**63 - 1 is the seed; anything else (a string, a bool, 0.5,
+    integer value) in 0 .. 2**64 - 1 is the seed; anything else (a string, a bool, 0.5,
     1e30, -1) is a DataError naming `where`, never truncated or wrapped."""
     if value is None:
         return None
@@ -49,7 +51,7 @@ def check_seed(value, where: str) -> int | None:
             raise DataError(f"{where}: {value!r} is not an integer reset seed")
     seed = int(value)
     if not 0 <= seed <= SEED_MAX:
-        raise DataError(f"{where}: {value!r} is outside 0 .. 2**63 - 1, the range of a reset seed")
+        raise DataError(f"{where}: {value!r} is outside 0 .. 2**64 - 1, the range of a reset seed")
     return seed
 
 
