@@ -30,6 +30,7 @@ def test_se_is_the_binomial_one_plus_the_spread_between_runs():
     agree (10, 10, 10) leave the binomial SE sqrt(0.25/60)."""
     spread = cell_stats(pl.DataFrame(_episodes(("ddim", "gaussian"), 1, [2, 10, 18], 20)))[0]
     assert spread["runs"] == 3 and spread["run_rates"] == [0.1, 0.5, 0.9]
+    assert spread["run_evals"] == ["ddim-gaussian-run0", "ddim-gaussian-run1", "ddim-gaussian-run2"]
     assert spread["se_binomial"] == pytest.approx(math.sqrt(0.25 / 60))
     assert spread["se_runs"] == pytest.approx(math.sqrt(0.16 / 3))
     assert spread["se"] == pytest.approx(math.sqrt(0.16 / 3))

@@ -28,8 +28,8 @@ def cell_stats(df: pl.DataFrame) -> list[dict]:
         # differ in the last bit (stats.json must be the same bytes for the same episodes)
         per_seed = (g.group_by(["eval", "seed"]).agg(pl.col("success").cast(pl.Float64).mean().alias("s"))
                     .sort("eval", "seed")["s"].to_numpy())
-        per_run = (g.group_by("eval").agg(pl.col("success").cast(pl.Float64).mean().alias("s"))
-                    .sort("eval")["s"].to_numpy())
+        runs = g.group_by("eval").agg(pl.col("success").cast(pl.Float64).mean().alias("s")).sort("eval")
+        per_run = runs["s"].to_numpy()
         n, succ = g.height, int(g["success"].sum())
         p = succ / n
         se_binomial = math.sqrt(p * (1 - p) / n)
@@ -40,9 +40,17 @@ def cell_stats(df: pl.DataFrame) -> list[dict]:
             "seed_mean": float(per_seed.mean()), "seed_std": float(per_seed.std()),
             "se_seeds": float(per_seed.std(ddof=1) / math.sqrt(len(per_seed))) if len(per_seed) > 1 else None,
             "se_binomial": se_binomial, "runs": len(per_run), "run_rates": [float(r) for r in per_run],
+            # the run (or evaluation) each rate is of, by name: stats.json holds no machine's paths
+            "run_evals": [_run_name(e) for e in runs["eval"].to_list()],
             "se_runs": se_runs, "se": se_with_runs(se_binomial, se_runs),
         })
     return out
+
+
+def _run_name(eval_folder: str) -> str:
+    """RUNS/NAME/eval -> NAME; an evaluation folder of its own -> its name."""
+    path = Path(eval_folder)
+    return path.parent.name if path.name == "eval" else path.name
 
 
 def se_with_runs(se_binomial: float, se_runs: float | None) -> float:
