@@ -190,9 +190,10 @@ BARE_SOURCES["kitchen"] = ("cvae", "gaussian")
 BARE_SOURCES["door-scripted"] += ("cvae" + SPREAD, "heuristic" + SPREAD)
 
 
-def models_for(setting: str, task: str) -> tuple["Model", ...]:
-    """The setting's columns, less the heuristic where the task has none."""
-    return tuple(m for m in MODELS[setting] if not is_heuristic(m.source) or task in HEURISTIC_TASKS)
+def models_for(setting: str, task: str, catalogue: dict | None = None) -> tuple["Model", ...]:
+    """The setting's columns (of MODELS, or of `catalogue`), less the heuristic where the task has none."""
+    return tuple(m for m in (catalogue or MODELS).get(setting, ()) if not is_heuristic(m.source)
+                 or task in HEURISTIC_TASKS)
 
 
 def is_heuristic(source: str | None) -> bool:
@@ -207,7 +208,7 @@ def select_models(setting: str, task: str, keys: tuple[str, ...] | None,
     keys = keys if keys is not None else default
     if keys is None:
         return models
-    models += tuple(m for m in EXTRA_MODELS.get(setting, ()) if not is_heuristic(m.source) or task in HEURISTIC_TASKS)
+    models += models_for(setting, task, EXTRA_MODELS)
     known = {m.key for m in MODELS[setting] + EXTRA_MODELS.get(setting, ())}
     bad = [k for k in keys if k not in known]
     if bad or not keys:
