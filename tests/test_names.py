@@ -54,3 +54,31 @@ def test_ingest_records_the_names(shared_data, workdirs):
     obs, act = dimension_names("adroit-door")
     assert meta["obs_names"] == list(obs) and meta["action_names"] == list(act)
     assert act[0] == "A_ARTz" and obs[-1] == "door_open"
+
+
+@pytest.mark.parametrize("task", NAMED_TASKS)
+def test_robot_state_is_the_joints_the_hand_drives(task):
+    """The robot/scene split of the observation (Task.robot_state_dims, LeRobot's
+    observation.state / observation.environment_state): every robot dimension is a joint with
+    an actuator of its own (A_<joint>), and no scene dimension is."""
+    obs, act = dimension_names(task)
+    t = get_task(task)
+    n = t.state_split(len(obs))
+    assert n is not None and t.robot_type == "adroit_shadow_hand" and t.instruction.endswith(".")
+    assert all(f"A_{name}" in act for name in obs[:n]), obs[:n]
+    assert not any(f"A_{name}" in act for name in obs[n:]), obs[n:]
+
+
+def test_kitchen_robot_state_is_the_pandas_joints():
+    """Kitchen's observation starts with the robot's own 9 joint positions and 9 velocities
+    (FrankaRobot._get_obs), then the objects'."""
+    t = get_task("kitchen")
+    env = t.make(seed=0)
+    try:
+        robot = env.unwrapped.robot_env
+        assert len(robot._get_obs()) == t.state_split(t.obs_dim) == 18
+        assert all(name.startswith("robot:panda0_") for name in robot.model_names.joint_names[:9])
+    finally:
+        env.close()
+    assert t.robot_type == "franka_panda" and t.instruction.endswith(".")
+    assert t.state_split(t.obs_dim + 1) is None          # dims that are not the task's: no split
