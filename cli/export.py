@@ -19,9 +19,12 @@ def export_lerobot(
     name: str = typer.Argument(..., help="dataset name (or folder) under $BRIDGER_DATASETS"),
     out: str = typer.Option(..., "--out", help="the LeRobot dataset folder to write"),
     overwrite: bool = typer.Option(False, help="replace an earlier LeRobot folder at --out"),
-    robot_type: Optional[str] = typer.Option(None, help="info.json robot_type (default: null)"),
+    robot_type: Optional[str] = typer.Option(
+        None, help="info.json robot_type (default: the task's robot, e.g. adroit_shadow_hand, franka_panda; "
+                   "else null)"),
     task_text: Optional[str] = typer.Option(
-        None, "--task-text", help="LeRobot's task for every episode (default: the dataset's task, env id or name)"),
+        None, "--task-text", help="LeRobot's task for every episode (default: the task's instruction sentence, "
+                                  "else the dataset's task, env id or name)"),
     data_file_size_mb: float = typer.Option(
         100.0, "--data-file-size-mb", help="start a new data file before one reaches this size (LeRobot's default 100)"),
 ) -> None:

@@ -33,8 +33,8 @@ class ExportConfig:
     out: str
     format: str = "lerobot"
     overwrite: bool = False
-    robot_type: str | None = None
-    task_text: str | None = None          # LeRobot's task; default: the task name, env id or name
+    robot_type: str | None = None         # default: the task's robot (pipeline/envs/registry.py), else null
+    task_text: str | None = None          # LeRobot's task; default: the task's instruction, else its name, env id or name
     data_files_size_in_mb: float = DEFAULT_DATA_FILE_SIZE_IN_MB
 
 

@@ -22,6 +22,7 @@ from pipeline.data.dataset import attach_extras, build_meta, load_meta, load_ste
 from pipeline.data.lerobot import LeRobotExport, read_lerobot, write_lerobot
 from pipeline.data.mcap_io import read_episode_seeds
 from pipeline.data.steps import Episode, Steps
+from pipeline.envs.registry import get_task
 from tests.cli import invoke
 
 OBS, ACT = 5, 3
@@ -147,8 +148,168 @@ def test_door_human_round_trip(workdirs, tmp_path, shared_data):
     assert (meta["env_id"], meta["task"]) == ("AdroitHandDoor-v1", "adroit-door")
     info = json.loads((out / "meta/info.json").read_text())
     assert (info["total_episodes"], info["total_frames"], info["fps"]) == (25, 6729, 100)
-    assert info["features"]["observation.state"]["shape"] == [39]
-    assert info["features"]["action"]["shape"] == [28]
+    features = info["features"]
+    obs_names = meta["obs_names"]
+    assert features["observation.state"]["shape"] == [27]          # the hand's joints ...
+    assert features["observation.state"]["names"] == obs_names[:27] and obs_names[26] == "THJ0"
+    assert features["observation.environment_state"]["shape"] == [12]   # ... and the door's
+    assert features["observation.environment_state"]["names"][:2] == ["latch", "door_hinge"]
+    assert features["action"]["shape"] == [28]
+    assert info["robot_type"] == "adroit_shadow_hand"
+    check_diffusion_inputs(out)
+    tasks = pq.read_table(out / "meta/tasks.parquet")["__index_level_0__"].to_pylist()
+    assert tasks == [get_task("adroit-door").instruction]
+
+
+# --- what LeRobot's diffusion policy asks of a dataset ---------------------------------
+
+def check_diffusion_inputs(folder: Path) -> dict:
+    """The checks `lerobot-train --policy.type=diffusion` makes of a dataset before training
+    (LeRobot 0.6: `datasets/utils.dataset_to_policy_features` sorts info.json's features into
+    VISUAL (image/video, shape (h, w, c) -> (c, h, w)), ENV (observation.environment_state),
+    STATE (any other observation.*) and ACTION; `DiffusionConfig.validate_features` wants at
+    least one image or the environment state, and images of one shape; the model conditions
+    on observation.state; the normaliser needs mean, std, min and max of each of them), applied
+    at the format level, since lerobot needs Python >= 3.12: the shapes are also those of the
+    data files' columns and of stats.json, whose min and max are the data's. Returns
+    {feature: (kind, shape)}."""
+    info = json.loads((folder / "meta/info.json").read_text())
+    stats = json.loads((folder / "meta/stats.json").read_text())
+    kinds = {}
+    for key, ft in info["features"].items():
+        shape = tuple(ft["shape"])
+        if ft["dtype"] in ("image", "video"):
+            assert len(shape) == 3 and ft["names"][2] in ("channel", "channels"), key
+            kinds[key] = ("VISUAL", (shape[2], shape[0], shape[1]))
+        elif key == "observation.environment_state":
+            kinds[key] = ("ENV", shape)
+        elif key.startswith("observation"):
+            kinds[key] = ("STATE", shape)
+        elif key.startswith("action"):
+            kinds[key] = ("ACTION", shape)
+    inputs = {k: v for k, v in kinds.items() if v[0] != "ACTION"}
+    assert any(kind in ("VISUAL", "ENV") for kind, _ in inputs.values()), \
+        "You must provide at least one image or the environment state among the inputs."
+    assert inputs.get("observation.state", ("",))[0] == "STATE"     # config.robot_state_feature
+    assert kinds.get("action", ("",))[0] == "ACTION"
+    assert len({shape for kind, shape in inputs.values() if kind == "VISUAL"}) <= 1
+    tables = [pq.read_table(p) for p in sorted((folder / "data").rglob("*.parquet"))]
+    for key, (kind, shape) in kinds.items():
+        for t in tables:
+            typ = t.schema.field(key).type
+            if kind == "VISUAL":
+                assert pa.types.is_struct(typ), key
+            elif shape == (1,):
+                assert not pa.types.is_nested(typ), key
+            else:
+                assert pa.types.is_fixed_size_list(typ) and (typ.list_size,) == shape, (key, typ)
+        want = (3, 1, 1) if kind == "VISUAL" else shape
+        for stat in ("mean", "std", "min", "max"):
+            x = np.asarray(stats[key][stat], dtype=np.float64)
+            assert x.shape == want and np.isfinite(x).all(), (key, stat, x.shape)
+        assert (np.asarray(stats[key]["std"]) >= 0).all()
+        if kind != "VISUAL":
+            values = np.concatenate([np.asarray(t[key].combine_chunks().flatten()).reshape(len(t), -1)
+                                     for t in tables])
+            np.testing.assert_array_equal(stats[key]["min"], values.min(0).astype(np.float64), err_msg=key)
+            np.testing.assert_array_equal(stats[key]["max"], values.max(0).astype(np.float64), err_msg=key)
+    return kinds
+
+
+def door_like(workdirs, name="door-like", steps: Steps | None = None) -> Path:
+    """A small dataset of the adroit-door task's dims and names, random values."""
+    from pipeline.envs.names import dimension_names
+
+    rng = np.random.default_rng(3)
+    steps = steps or Steps.from_episodes([Episode.build(
+        rng.normal(size=(n, 39)), rng.uniform(-1, 1, (n, 28)), rng.normal(size=n), np.r_[np.zeros(n - 1, bool), True],
+        np.zeros(n, bool), np.zeros(n, bool), seed=n) for n in (5, 3, 7)], 100)
+    obs, act = dimension_names("adroit-door")
+    meta = build_meta(steps, name, 100, {"source": "test", "license": "made up for the test"},
+                      env_id="AdroitHandDoor-v1", task="adroit-door", obs_names=list(obs), action_names=list(act))
+    folder = workdirs[0] / name
+    folder.mkdir()
+    write_dataset(folder, steps, meta)
+    return folder
+
+
+def test_state_only_export_passes_diffusions_feature_check(workdirs, tmp_path):
+    """A task's export splits the observation into the robot's state and the scene's
+    (Task.robot_state_dims), sets robot_type and the task's sentence, and reads back exactly."""
+    src = door_like(workdirs)
+    out, back = round_trip(workdirs, tmp_path, "door-like")
+    same_dataset(src, back)
+    kinds = check_diffusion_inputs(out)
+    assert kinds["observation.state"] == ("STATE", (27,)) and kinds["observation.environment_state"] == ("ENV", (12,))
+    info = json.loads((out / "meta/info.json").read_text())
+    assert list(info["features"])[:3] == ["observation.state", "observation.environment_state", "action"]
+    assert info["robot_type"] == "adroit_shadow_hand"
+    text = get_task("adroit-door").instruction
+    assert pq.read_table(out / "meta/tasks.parquet")["__index_level_0__"].to_pylist() == [text]
+    eps = pq.read_table(out / "meta/episodes/chunk-000/file-000.parquet")
+    assert eps["tasks"].to_pylist() == [[text]] * 3
+    assert np.shape(eps["stats/observation.environment_state/mean"].to_pylist()[0]) == (12,)
+    meta = load_meta(back)
+    assert meta["task"] == "adroit-door" and meta["provenance"]["robot_type"] == "adroit_shadow_hand"
+    data = pq.read_table(out / "data/chunk-000/file-000.parquet")
+    joined = np.concatenate([np.stack(data[k].to_numpy(zero_copy_only=False))
+                             for k in ("observation.state", "observation.environment_state")], axis=1)
+    np.testing.assert_array_equal(joined, load_steps(src).observation)
+
+
+def test_an_earlier_export_without_environment_state_still_reads(workdirs, tmp_path):
+    """Exports made before the split: the whole observation in observation.state, the task
+    text the registry name, robot_type null. They ingest as before, exactly."""
+    from dataclasses import replace
+
+    src = door_like(workdirs)
+    meta, steps = load_meta(src), load_steps(src)
+    steps.seeds = read_episode_seeds(src / "episodes.mcap")
+    spec = replace(LeRobotExport.of_dataset(meta, steps.seeds), state_dims=None, robot_type=None, task="adroit-door")
+    out = tmp_path / "old"
+    out.mkdir()
+    info = write_lerobot(out, steps, spec)
+    assert info["features"]["observation.state"]["shape"] == [39] and "observation.environment_state" not in info["features"]
+    res = invoke("ingest", f"lerobot:{out}", "--name", "old-back")
+    assert res.exit_code == 0, res.output
+    same_dataset(src, workdirs[0] / "old-back")
+
+
+def test_bad_environment_state_is_refused(workdirs, tmp_path):
+    door_like(workdirs)
+    out = tmp_path / "o"
+    assert invoke("export", "lerobot", "door-like", "--out", out).exit_code == 0
+    path = out / "data/chunk-000/file-000.parquet"
+    t = pq.read_table(path)
+    i = t.column_names.index("observation.environment_state")
+    short = pa.FixedSizeListArray.from_arrays(pa.array(np.zeros(len(t) * 11, np.float32)), 11)
+    pq.write_table(t.set_column(i, pa.field("observation.environment_state", short.type), short), path)
+    res = invoke("ingest", f"lerobot:{out}", "--name", "x")
+    assert res.exit_code == 2 and f"{path}" in " ".join(res.output.split()), res.output
+    assert "observation.environment_state has rows of [11] values" in " ".join(res.output.split())
+    assert not (workdirs[0] / "x").exists()
+
+
+def test_options_override_the_tasks_robot_and_text(workdirs, tmp_path):
+    door_like(workdirs)
+    out = tmp_path / "o"
+    res = invoke("export", "lerobot", "door-like", "--out", out, "--robot-type", "my_hand", "--task-text", "Do it.")
+    assert res.exit_code == 0, res.output
+    assert json.loads((out / "meta/info.json").read_text())["robot_type"] == "my_hand"
+    assert pq.read_table(out / "meta/tasks.parquet")["__index_level_0__"].to_pylist() == ["Do it."]
+
+
+def test_an_unsplit_export_is_what_diffusion_refuses(workdirs, tmp_path):
+    """Without a task that says where the robot's state ends, the whole observation is
+    observation.state (as exports did before the split), robot_type null: the diffusion check
+    refuses it, as LeRobot does. Such a folder still reads back exactly (test_round_trip_is_exact)."""
+    make_dataset(workdirs[0], "toy")
+    out = tmp_path / "toy-lerobot"
+    assert invoke("export", "lerobot", "toy", "--out", out).exit_code == 0
+    info = json.loads((out / "meta/info.json").read_text())
+    assert "observation.environment_state" not in info["features"] and info["robot_type"] is None
+    with pytest.raises(AssertionError, match="at least one image or the environment state"):
+        check_diffusion_inputs(out)
 
 
 # --- the layout, as LeRobot v3.0 has it -------------------------------------------------

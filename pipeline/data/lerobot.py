@@ -30,9 +30,14 @@ DIR/
 ```
 
 Features (a shape (1,) feature is a plain column, a shape (n,) one fixed_size_list[n], as
-`get_hf_features_from_features` makes them): `observation.state` float32 (obs_dim,),
-`action` float32 (action_dim,), `next.reward` float64 (ours is float64; LeRobot's recorders
-use float32), `next.done` bool (= terminated or truncated: the episode ended here),
+`get_hf_features_from_features` makes them): `observation.state` float32, the robot's own
+state, and `observation.environment_state` float32, the objects' and the goal's, where the
+task says where one ends (Task.robot_state_dims: observation[:N] and observation[N:], so
+LeRobot's diffusion policy, which needs an image or an environment state, trains on a
+state-only export); otherwise `observation.state` is the whole observation (obs_dim,);
+`action` float32 (action_dim,), `next.reward` float64 (ours is float64, kept so the round
+trip is exact; LeRobot's recorders use float32, and LeRobotDataset hands it out as a float32
+tensor either way), `next.done` bool (= terminated or truncated: the episode ended here),
 `next.terminated` bool and `next.truncated` bool (so both flags come back exactly),
 `next.success` bool (left out when the dataset has no success labels and no step marked
 successful), then LeRobot's own
@@ -69,6 +74,7 @@ EPISODES_PATH = f"{EPISODES_DIR}/{CHUNK_FILE_PATTERN}.parquet"
 QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)   # compute_stats.DEFAULT_QUANTILES -> q01 ... q99
 
 OBS, ACTION = "observation.state", "action"
+ENV_STATE = "observation.environment_state"   # utils/constants.py OBS_ENV_STATE
 IMAGES = "observation.images."          # + camera name: an image feature (utils.py OBS_IMAGES)
 REWARD, DONE, TERMINATED, TRUNCATED, SUCCESS = ("next.reward", "next.done", "next.terminated",
                                                 "next.truncated", "next.success")
@@ -88,14 +94,20 @@ SIDECAR_FORMAT = "bridger-lerobot-export"
 
 def features_for(obs_dim: int, action_dim: int, obs_names: list[str] | None = None,
                  action_names: list[str] | None = None, success: bool = True,
-                 cameras: dict | None = None) -> dict:
+                 cameras: dict | None = None, state_dims: int | None = None) -> dict:
     """info.json `features` for a dataset of these dims; each camera {name: {height, width}}
-    an `observation.images.NAME` image feature (dtype "image", shape [H, W, 3])."""
+    an `observation.images.NAME` image feature (dtype "image", shape [H, W, 3]). With
+    `state_dims` N (0 < N < obs_dim) the observation's first N dims are `observation.state`
+    and the rest `observation.environment_state`, each with its share of the names."""
     scalar = lambda dtype: {"dtype": dtype, "shape": [1], "names": None}  # noqa: E731
-    out = {OBS: {"dtype": "float32", "shape": [obs_dim], "names": obs_names},
+    n = state_dims if state_dims is not None and 0 < state_dims < obs_dim else obs_dim
+    out = {OBS: {"dtype": "float32", "shape": [n], "names": obs_names[:n] if obs_names else obs_names}}
+    if n < obs_dim:
+        out[ENV_STATE] = {"dtype": "float32", "shape": [obs_dim - n], "names": obs_names[n:] if obs_names else None}
+    out.update({
            ACTION: {"dtype": "float32", "shape": [action_dim], "names": action_names},
            REWARD: scalar("float64"), DONE: scalar("bool"), TERMINATED: scalar("bool"),
-           TRUNCATED: scalar("bool")}
+           TRUNCATED: scalar("bool")})
     if success:
         out[SUCCESS] = scalar("bool")
     for cam, spec in sorted((cameras or {}).items()):
@@ -115,8 +127,9 @@ def _hf_feature(ft: dict) -> dict:
 
 
 def _frame_columns(steps: Steps, features: dict) -> dict[str, np.ndarray]:
-    n = len(steps)
-    cols = {OBS: steps.observation, ACTION: steps.action, REWARD: steps.reward,
+    n, k = len(steps), features[OBS]["shape"][0]
+    cols = {OBS: steps.observation[:, :k], ENV_STATE: steps.observation[:, k:],
+            ACTION: steps.action, REWARD: steps.reward,
             DONE: steps.terminated | steps.truncated, TERMINATED: steps.terminated,
             TRUNCATED: steps.truncated, SUCCESS: steps.success,
             "timestamp": steps.timestamp.astype(np.float32),
@@ -270,6 +283,7 @@ class LeRobotExport:
     action_names: list[str] | None = None
     success_labels: bool = True
     robot_type: str | None = None
+    state_dims: int | None = None      # observation[:N] -> observation.state, the rest environment_state
     cameras: dict = field(default_factory=dict)   # {name: {height, width, ...}}: image features
     sidecar: dict = field(default_factory=dict)   # meta/bridger.json
     chunks_size: int = DEFAULT_CHUNK_SIZE
@@ -281,11 +295,20 @@ class LeRobotExport:
                    source_sha256: dict | None = None, initial_states: list | None = None) -> "LeRobotExport":
         """The export of a dataset with this meta.json and these reset seeds; what LeRobot has no
         field for (env id, our task name, seeds, initial states, how the frames were made,
-        provenance) goes to meta/bridger.json."""
+        provenance) goes to meta/bridger.json. Where meta.json names a registered task, that
+        task gives the defaults: the task text is its instruction sentence, robot_type its
+        robot, and its robot_state_dims split the observation (pipeline/envs/registry.py);
+        otherwise the text is the task, env id or name, robot_type null, no split."""
+        from pipeline.envs.registry import TASKS  # noqa: PLC0415
+
         labels = bool(meta.get("success_labels", True))
-        return cls(fps=meta["fps"], task=task_text or meta.get("task") or meta.get("env_id") or meta["name"],
+        task = TASKS.get(meta.get("task") or "")
+        text = task_text or (task and task.instruction) or meta.get("task") or meta.get("env_id") or meta["name"]
+        return cls(fps=meta["fps"], task=text,
                    obs_names=meta.get("obs_names"), action_names=meta.get("action_names"), success_labels=labels,
-                   robot_type=robot_type, data_files_size_in_mb=data_files_size_in_mb,
+                   robot_type=robot_type or (task and task.robot_type) or None,
+                   state_dims=task.state_split(int(meta["obs_dim"])) if task else None,
+                   data_files_size_in_mb=data_files_size_in_mb,
                    cameras=dict(meta.get("cameras") or {}),
                    sidecar={"name": meta["name"], "env_id": meta.get("env_id"), "task": meta.get("task"),
                             "seeds": seeds, "success_labels": labels, "provenance": meta.get("provenance"),
@@ -315,8 +338,11 @@ def write_lerobot(folder: str | Path, steps: Steps, spec: LeRobotExport) -> dict
     if sorted(spec.cameras) != sorted(steps.frames):
         raise DataError(f"{folder}: the export lists cameras {sorted(spec.cameras)}, the steps carry "
                         f"frames of {sorted(steps.frames)}")
+    if spec.state_dims is not None and not 0 < spec.state_dims < steps.obs_dim:
+        raise DataError(f"{folder}: state_dims {spec.state_dims} does not split {steps.obs_dim} observation dims")
     features = features_for(steps.obs_dim, steps.action_dim, spec.obs_names, spec.action_names,
-                            success=spec.success_labels or bool(steps.success.any()), cameras=spec.cameras)
+                            success=spec.success_labels or bool(steps.success.any()), cameras=spec.cameras,
+                            state_dims=spec.state_dims)
     table = _frame_table(steps, features)
     cols = _frame_columns(steps, features)
     bounds = steps.episode_bounds()
@@ -426,6 +452,11 @@ def _names(ft: dict, dim: int) -> list[str] | None:
     return None
 
 
+def _joined_names(parts: list[list[str] | None]) -> list[str] | None:
+    """The names of features joined into one vector: None unless every part has its names."""
+    return None if any(p is None for p in parts) else [n for p in parts for n in p]
+
+
 def _read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
     try:
         schema = pq.read_schema(path)
@@ -488,7 +519,11 @@ def _check_info(info, path: Path) -> tuple[dict, float]:
         if not isinstance(features.get(key), dict):
             raise DataError(f"{path}: features lack {key!r} (bridger needs {OBS}, {ACTION}, "
                             f"episode_index and frame_index; has {sorted(features)})")
-    for key in (OBS, ACTION):
+    if ENV_STATE in features and not isinstance(features[ENV_STATE], dict):
+        raise DataError(f"{path}: feature {ENV_STATE} is {features[ENV_STATE]!r}, not an object")
+    for key in (OBS, ENV_STATE, ACTION):
+        if key not in features:
+            continue
         ft = features[key]
         shape = ft.get("shape")
         if ft.get("dtype") not in ("float32", "float64") or not isinstance(shape, list) or \
@@ -688,7 +723,9 @@ def _sha256(path: Path) -> str:
 
 
 def read_lerobot(folder: str | Path) -> SourceData:
-    """The episodes of a LeRobot v3.0 dataset folder: `observation.state` and `action`, with
+    """The episodes of a LeRobot v3.0 dataset folder: `observation.state` (followed, where the
+    folder has it, by `observation.environment_state`: the observation is the two joined in
+    that order, which is how our exports split it) and `action`, with
     `next.reward` (else 0), `next.terminated` (else `next.done` and not `next.truncated`),
     `next.truncated` and `next.success` where present, and each 3-channel image feature
     `observation.images.NAME` (encoded bytes in the data files) as camera NAME's frames;
@@ -712,7 +749,9 @@ def read_lerobot(folder: str | Path) -> SourceData:
         _inside(folder, info_path, INFO_PATH)
     info = read_json(info_path, "a LeRobot dataset folder holds meta/info.json")
     features, fps = _check_info(info, info_path)
-    obs_dim, act_dim = features[OBS]["shape"][0], features[ACTION]["shape"][0]
+    obs_keys = [k for k in (OBS, ENV_STATE) if k in features]
+    obs_dims = [features[k]["shape"][0] for k in obs_keys]
+    obs_dim, act_dim = sum(obs_dims), features[ACTION]["shape"][0]
     meta_rows, meta_files = _read_episodes_meta(folder)
     side = _sidecar(folder, len(meta_rows))
     seeds, states = side.get("seeds"), side.get("initial_states")
@@ -724,7 +763,7 @@ def read_lerobot(folder: str | Path) -> SourceData:
                     and k.startswith(IMAGES) and isinstance(ft.get("shape"), list) and len(ft["shape"]) == 3
                     and ft["shape"][2] == 3 and all(isinstance(d, int) and not isinstance(d, bool) and d > 0
                                                     for d in ft["shape"]))
-    wanted = [c for c in (OBS, ACTION, REWARD, DONE, TERMINATED, TRUNCATED, SUCCESS, "timestamp",
+    wanted = [c for c in (OBS, ENV_STATE, ACTION, REWARD, DONE, TERMINATED, TRUNCATED, SUCCESS, "timestamp",
                           "frame_index", "episode_index", "index") if c in features] + images
     tables: dict[Path, pa.Table] = {}
     runs: dict[Path, dict[int, list[tuple[int, int]]]] = {}
@@ -775,8 +814,10 @@ def read_lerobot(folder: str | Path) -> SourceData:
             frames[k[len(IMAGES):]] = image_bytes(t.column(k), path, k)
             check_images(frames[k[len(IMAGES):]], f"{where}: {k}", size=tuple(features[k]["shape"][:2]),
                          decode=True)
+        obs = [_vectors(t.column(k), d, k, path) for k, d in zip(obs_keys, obs_dims)]
         episodes.append(Episode.build(
-            _vectors(t.column(OBS), obs_dim, OBS, path), _vectors(t.column(ACTION), act_dim, ACTION, path),
+            obs[0] if len(obs) == 1 else np.concatenate(obs, axis=1),
+            _vectors(t.column(ACTION), act_dim, ACTION, path),
             _scalars(t, REWARD, path), term, trunc, _flags(t, SUCCESS, path),
             seed=seeds[e] if seeds is not None else None, where=where,
             initial_state=states[e] if states is not None else None, frames=frames))
@@ -792,7 +833,8 @@ def read_lerobot(folder: str | Path) -> SourceData:
     cameras = side.get("cameras") or {}
     return SourceData(episodes, side.get("env_id"), info={
         "format": f"lerobot-{CODEBASE_VERSION}", "fps": fps,
-        "obs_names": _names(features[OBS], obs_dim), "action_names": _names(features[ACTION], act_dim),
+        "obs_names": _joined_names([_names(features[k], d) for k, d in zip(obs_keys, obs_dims)]),
+        "action_names": _names(features[ACTION], act_dim),
         "success_labels": side["success_labels"] if isinstance(side.get("success_labels"), bool)
         else SUCCESS in features, "task": side.get("task"), "tasks": tasks,
         "robot_type": info.get("robot_type"), "origin": origin, "unverified_origin": claim,
