@@ -567,3 +567,42 @@ def test_reads_a_plain_lerobot_folder(workdirs, exported):
     assert meta["obs_names"] == [f"joint_{i}" for i in range(OBS)]
     assert meta["provenance"]["skipped_features"] == ["observation.images.top"]
     assert "exported_from" not in meta["provenance"]
+
+
+# --- Hugging Face `datasets` reads the image columns as images ---------------------------
+
+def test_hf_datasets_decodes_the_frames_as_images(workdirs, tmp_path):
+    """frames/CAMERA.parquet and the LeRobot data files carry the `huggingface` schema
+    metadata (the columns' `datasets` features), so `datasets.Dataset.from_parquet` gives PIL
+    images for the image column, with no cast_column(..., Image()) needed."""
+    from pipeline.envs.camera import decode_image, encode_jpeg
+
+    steps = toy_steps()
+    rng = np.random.default_rng(3)
+    steps.frames = {"cam": [encode_jpeg(rng.integers(0, 255, (12, 16, 3), dtype=np.uint8)) for _ in range(len(steps))]}
+    meta = build_meta(steps, "cams", 20, {"source": "test", "license": "made up for the test"},
+                      cameras={"cam": {"height": 12, "width": 16, "format": "jpeg"}})
+    folder = workdirs[0] / "cams"
+    folder.mkdir()
+    write_dataset(folder, steps, meta)
+    frames = folder / "frames/cam.parquet"
+    hf = json.loads(pq.read_schema(frames).metadata[b"huggingface"])["info"]["features"]
+    assert hf == {"episode_index": {"dtype": "int32", "_type": "Value"},
+                  "frame_index": {"dtype": "int32", "_type": "Value"},
+                  "timestamp": {"dtype": "float64", "_type": "Value"}, "image": {"_type": "Image"}}
+    out = tmp_path / "cams-lerobot"
+    assert invoke("export", "lerobot", "cams", "--out", out).exit_code == 0
+
+    datasets = pytest.importorskip("datasets")
+    from PIL import Image
+
+    for path, column in ((frames, "image"), (out / "data/chunk-000/file-000.parquet", "observation.images.cam")):
+        ds = datasets.Dataset.from_parquet(str(path), cache_dir=str(tmp_path / "hf-cache"), keep_in_memory=True)
+        assert isinstance(ds.features[column], datasets.Image), (path, ds.features)
+        assert len(ds) == len(steps)
+        for r in (0, len(steps) - 1):
+            img = ds[r][column]
+            assert isinstance(img, Image.Image) and img.size == (16, 12), path
+            np.testing.assert_array_equal(np.asarray(img.convert("RGB")), decode_image(steps.frames["cam"][r]))
+    # the frames still read as ours, and the dataset still verifies
+    assert invoke("datasets", "verify", "cams").exit_code == 0

@@ -8,7 +8,9 @@
                              timestamp float64, image struct<bytes: binary, path: string> (the
                              Hugging Face `Image` layout LeRobot's image features use; bytes
                              are JPEG, path is null); the schema's `bridger` metadata holds
-                             {camera, height, width, format}
+                             {camera, height, width, format}, and its `huggingface` metadata
+                             the columns' `datasets` features (the image an `Image`), as in
+                             LeRobot's data files, so `datasets` decodes the frames as images
 
 Both are also in episodes.mcap (`/episode/initial_state`, `/camera/NAME`), which is what
 `bridger datasets verify` compares them with.
@@ -27,6 +29,23 @@ from pipeline.data.steps import DataError, Steps
 INITIAL_STATES_FILE = "initial_states.parquet"
 FRAMES_DIR = "frames"
 IMAGE_TYPE = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
+
+
+def huggingface_metadata(features: dict[str, dict]) -> str:
+    """The Arrow schema metadata value under b"huggingface" that Hugging Face `datasets`
+    writes and reads back ({"info": {"features": ...}}): without it `datasets` sees the image
+    struct as a plain {bytes, path} dict, with it an `Image` feature it decodes. `features`
+    maps each column to its `datasets` feature JSON, e.g. {"dtype": "int32", "_type": "Value"}
+    or {"_type": "Image"}."""
+    return json.dumps({"info": {"features": features}})
+
+
+def hf_value(dtype: str) -> dict:
+    """The `datasets` feature JSON of a plain column of `dtype` (Value)."""
+    return {"dtype": dtype, "_type": "Value"}
+
+
+HF_IMAGE = {"_type": "Image"}
 
 
 def image_array(images: list[bytes]) -> pa.StructArray:
@@ -118,7 +137,10 @@ def write_frames(folder: Path, steps: Steps, camera: str, info: dict) -> None:
                       "frame_index": pa.array(steps.frame_index, type=pa.int32()),
                       "timestamp": pa.array(steps.timestamp, type=pa.float64()),
                       "image": image_array(steps.frames[camera])})
-    table = table.replace_schema_metadata({"bridger": json.dumps({"camera": camera, **info})})
+    hf = {"episode_index": hf_value("int32"), "frame_index": hf_value("int32"),
+          "timestamp": hf_value("float64"), "image": HF_IMAGE}
+    table = table.replace_schema_metadata({"bridger": json.dumps({"camera": camera, **info}),
+                                           "huggingface": huggingface_metadata(hf)})
     # JPEG does not compress further; the index columns do
     pq.write_table(table, frames_path(folder, camera), compression="zstd")
 

@@ -58,7 +58,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from pipeline.data.extras import check_images, image_array, image_bytes
+from pipeline.data.extras import HF_IMAGE, check_images, hf_value, huggingface_metadata, image_array, image_bytes
 from pipeline.data.readers import SourceData, check_seed
 from pipeline.data.steps import DataError, Episode, Steps, read_json
 
@@ -119,8 +119,8 @@ def features_for(obs_dim: int, action_dim: int, obs_names: list[str] | None = No
 def _hf_feature(ft: dict) -> dict:
     """The `datasets` feature JSON of a LeRobot feature (get_hf_features_from_features)."""
     if ft["dtype"] == "image":
-        return {"_type": "Image"}
-    value = {"dtype": ft["dtype"], "_type": "Value"}
+        return dict(HF_IMAGE)
+    value = hf_value(ft["dtype"])
     if list(ft["shape"]) == [1]:
         return value
     return {"feature": value, "length": int(ft["shape"][0]), "_type": "Sequence"}
@@ -153,10 +153,10 @@ def _arrow_column(x, ft: dict) -> pa.Array:
 
 def _frame_table(steps: Steps, features: dict) -> pa.Table:
     cols = _frame_columns(steps, features)
-    hf = {"info": {"features": {k: _hf_feature(ft) for k, ft in features.items()}}}
+    hf = huggingface_metadata({k: _hf_feature(ft) for k, ft in features.items()})
     schema = pa.schema([pa.field(k, _arrow_column(cols[k][:0], ft).type)
                         for k, ft in features.items()],
-                       metadata={"huggingface": json.dumps(hf)})
+                       metadata={"huggingface": hf})
     return pa.table({k: _arrow_column(cols[k], ft) for k, ft in features.items()}, schema=schema)
 
 
