@@ -23,6 +23,7 @@ from pipeline.envs.names import dimension_names
 from pipeline.data.collect import collect
 from pipeline.data.lerobot import read_lerobot
 from pipeline.data.dataset import build_meta, write_dataset
+from pipeline.data.mcap_io import LOG_TIME_EPOCH_NS, log_times_fit
 from pipeline.data.steps import DataError, Steps
 from pipeline.envs.registry import TASKS, Task, get_task, task_for_env_id
 from pipeline.sources.dapg import DapgPolicy
@@ -196,12 +197,14 @@ def _cameras(cfg: IngestConfig, kind: str, where: str, task: Task | None, data: 
 
 
 def _check_log_times(fps, episodes, option: str) -> None:
-    """Row r of episodes.mcap is logged at r / fps in 64-bit nanoseconds: at most 1e9 per
-    second (one ns apart), and at least as many as keep the last row's time in range."""
+    """Row r of episodes.mcap is logged at its epoch + r / fps in 64-bit nanoseconds
+    (pipeline.data.mcap_io.log_times): at most 1e9 steps a second (one ns apart), and at least
+    as many as keep the last row's time in range."""
     rows = sum(len(e) for e in episodes)
     ok = isinstance(fps, (int, float)) and not isinstance(fps, bool) and math.isfinite(fps) and fps > 0
-    if not (ok and 1 <= round(1e9 / fps) and rows * round(1e9 / fps) < 2 ** 63):
-        raise StageError(f"{option} {fps}: must be between {max(1e9 * rows / 2 ** 63, 1e-9):.3g} and 1e9 steps "
+    if not (ok and log_times_fit(rows, fps)):
+        slowest = 1e9 * rows / (2 ** 63 - LOG_TIME_EPOCH_NS)
+        raise StageError(f"{option} {fps}: must be between {max(slowest, 1e-9):.3g} and 1e9 steps "
                          f"per second for these {rows} steps (episodes.mcap logs times in 64-bit nanoseconds)")
 
 

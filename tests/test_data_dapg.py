@@ -57,27 +57,93 @@ def test_door_demos_in_both_files(door_dataset):
 
 def test_mcap_carries_the_key_points_in_a_foxglove_schema(door_dataset):
     """/scene/keypoints: one foxglove.PointCloud a step (schema from foxglove-schemas-protobuf),
-    decoded with that package's own class: the palm and handle positions of the observation."""
+    decoded with that package's own class: the palm and handle positions of the observation,
+    a colour each; /tf: one foxglove.FrameTransforms a step, "world" -> "palm" and "handle" at
+    those positions, so Foxglove's 3D panel resolves the "world" frame."""
+    from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
     from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
     from mcap.reader import make_reader
 
+    from pipeline.data.foxglove import POINT_COLOURS, cloud_points, colour_hex
+
     folder, _ = door_dataset
     steps, meta = load_steps(folder), load_meta(folder)
-    clouds = []
+    clouds, tfs = [], []
     with open(folder / "episodes.mcap", "rb") as f:
         reader = make_reader(f)
-        channel = next(c for c in reader.get_summary().channels.values() if c.topic == "/scene/keypoints")
-        assert channel.metadata == {"frame": "world", "points": "palm,handle"}
-        for schema, ch, message in reader.iter_messages(topics=["/scene/keypoints"], log_time_order=True):
-            assert schema.name == "foxglove.PointCloud" and schema.encoding == "protobuf"
-            clouds.append(PointCloud.FromString(message.data))
-    assert len(clouds) == len(steps)
+        channels = {c.topic: c for c in reader.get_summary().channels.values()}
+        assert channels["/scene/keypoints"].metadata == {
+            "frame": "world", "points": "palm,handle", "colors": ",".join(colour_hex(c) for c in POINT_COLOURS[:2])}
+        assert channels["/tf"].metadata == {"root": "world", "frames": "palm,handle"}
+        for schema, ch, message in reader.iter_messages(topics=["/scene/keypoints", "/tf"], log_time_order=True):
+            assert schema.encoding == "protobuf"
+            if ch.topic == "/tf":
+                assert schema.name == "foxglove.FrameTransforms"
+                tfs.append(FrameTransforms.FromString(message.data))
+            else:
+                assert schema.name == "foxglove.PointCloud"
+                clouds.append(PointCloud.FromString(message.data))
+    assert len(clouds) == len(tfs) == len(steps)
     names = meta["obs_names"]
     cols = [names.index(f"{p}_{a}") for p in ("palm", "handle") for a in "xyz"]
     for r in (0, 1234, len(steps) - 1):
         c = clouds[r]
-        assert c.frame_id == "world" and c.point_stride == 12 and [f.name for f in c.fields] == ["x", "y", "z"]
-        np.testing.assert_array_equal(np.frombuffer(c.data, "<f4"), steps.observation[r, cols])
+        assert c.frame_id == "world" and c.point_stride == 16
+        assert [f.name for f in c.fields] == ["x", "y", "z", "red", "green", "blue", "alpha"]
+        xyz, rgba = cloud_points(c)
+        np.testing.assert_array_equal(xyz.reshape(-1), steps.observation[r, cols])
+        np.testing.assert_array_equal(rgba, np.array(POINT_COLOURS[:2], np.uint8))
+        t = tfs[r].transforms
+        assert [(x.parent_frame_id, x.child_frame_id) for x in t] == [("world", "palm"), ("world", "handle")]
+        got = np.array([[x.translation.x, x.translation.y, x.translation.z] for x in t], np.float32)
+        np.testing.assert_array_equal(got.reshape(-1), steps.observation[r, cols])
+        assert all(x.rotation.w == 1.0 and x.timestamp == c.timestamp for x in t)
+
+
+def test_mcap_names_every_dimension_and_documents_its_time_base(door_dataset):
+    """The vector channels carry the dimension names (channel metadata `names`), and
+    /observation/named, /action/named hold the same values under those names, so a viewer
+    that reads only schemas (Foxglove) shows `latch`; log times are 2000-01-01 + dataset time,
+    as the `bridger` metadata record says."""
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    from pipeline.data.mcap_io import LOG_TIME_EPOCH_NS
+
+    folder, _ = door_dataset
+    steps, meta = load_steps(folder), load_meta(folder)
+    named = {"/observation/named": [], "/action/named": []}
+    times = []
+    with open(folder / "episodes.mcap", "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        summary = reader.get_summary()
+        channels = {c.topic: c for c in summary.channels.values()}
+        for topic, key in (("/observation", "obs_names"), ("/action", "action_names")):
+            assert json.loads(channels[topic].metadata["names"]) == meta[key]
+            assert json.loads(channels[topic + "/named"].metadata["names"]) == meta[key]
+            assert summary.schemas[channels[topic + "/named"].schema_id].name == f"bridger.named.{topic[1:].title()}"
+        for _s, ch, message, decoded in reader.iter_decoded_messages(topics=list(named) + ["/observation"],
+                                                                     log_time_order=True):
+            if ch.topic == "/observation":
+                times.append(message.log_time)
+                continue
+            named[ch.topic].append(decoded)
+        f.seek(0)
+        record = next(m for m in make_reader(f).iter_metadata() if m.name == "bridger").metadata
+    assert record["log_time_epoch"] == "2000-01-01T00:00:00Z" and "dataset time" in record["time_base"]
+    assert int(record["log_time_epoch_ns"]) == LOG_TIME_EPOCH_NS == 946684800 * 10 ** 9
+    step = int(record["log_time_step_ns"])
+    assert step == 10_000_000
+    np.testing.assert_array_equal(times, LOG_TIME_EPOCH_NS + step * np.arange(len(steps)))
+    obs = named["/observation/named"]
+    assert len(obs) == len(named["/action/named"]) == len(steps)
+    latch = meta["obs_names"].index("latch")
+    for r in (0, 777, len(steps) - 1):
+        assert (obs[r].episode_index, obs[r].frame_index) == (steps.episode_index[r], steps.frame_index[r])
+        assert np.float32(obs[r].latch) == steps.observation[r, latch]
+        np.testing.assert_array_equal([getattr(obs[r], n) for n in meta["obs_names"]], steps.observation[r])
+        np.testing.assert_array_equal([getattr(named["/action/named"][r], n) for n in meta["action_names"]],
+                                      steps.action[r])
 
 
 def test_rerun_checks_and_decodes_the_mcap(door_dataset, tmp_path):

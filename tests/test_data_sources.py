@@ -299,3 +299,101 @@ def test_kitchen_mixed_minari_layout_ingests_as_the_kitchen_task(tmp_path, workd
         np.testing.assert_array_equal(steps.action[s:e], act)
     assert meta["success_labels"] is False
     assert meta["provenance"]["minari"]["algorithm_name"] == "Human"
+
+
+# --- episodes.mcap: names, transforms, colours and the time base; older files still read --
+
+def _toy_with_positions(root: Path, name: str, obs_names: list[str]) -> Path:
+    from pipeline.data.dataset import build_meta, write_dataset
+    from tests.test_lerobot import toy_steps
+
+    steps = toy_steps()
+    steps.observation = np.concatenate([steps.observation, steps.observation[:, :len(obs_names) - OBS]], axis=1) \
+        if len(obs_names) > OBS else steps.observation
+    meta = build_meta(steps, name, 20, {"source": "test", "license": "made up for the test"},
+                      env_id="Toy-v0", obs_names=obs_names, action_names=["x", "y", "z"])
+    folder = root / name
+    folder.mkdir()
+    write_dataset(folder, steps, meta)
+    return folder
+
+
+def _as_written_before(path: Path) -> None:
+    """Rewrite an episodes.mcap as bridger wrote it before the names, the transforms, the point
+    colours and the epoch: log times from 1 ns, `dim` alone in the channel metadata, no named
+    or /tf channels, x, y, z only in the point clouds, no time base in the metadata record."""
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, Writer
+    from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+
+    from pipeline.data.foxglove import cloud_points, point_cloud
+    from pipeline.data.mcap_io import LOG_TIME_EPOCH_NS
+
+    drop = {"/observation/named", "/action/named", "/tf"}
+    old = path.with_suffix(".new")
+    path.rename(old)
+    with open(old, "rb") as src, open(path, "wb") as dst:
+        summary = make_reader(src).get_summary()
+        writer = Writer(dst, compression=CompressionType.ZSTD)
+        writer.start(profile="", library="bridger")
+        sids = {sid: writer.register_schema(s.name, s.encoding, s.data) for sid, s in summary.schemas.items()}
+        cids = {}
+        for cid, c in summary.channels.items():
+            if c.topic not in drop:
+                meta = {k: v for k, v in c.metadata.items() if k not in ("names", "colors")}
+                cids[cid] = writer.register_channel(c.topic, c.message_encoding, sids[c.schema_id], meta)
+        src.seek(0)
+        for rec in make_reader(src).iter_metadata():
+            writer.add_metadata(rec.name, {k: v for k, v in rec.metadata.items() if not k.startswith(("time_", "log_time"))})
+        src.seek(0)
+        for _s, c, m in make_reader(src).iter_messages(log_time_order=True):
+            if c.id not in cids:
+                continue
+            t, data = m.log_time - LOG_TIME_EPOCH_NS + 1, m.data
+            if c.topic == "/scene/keypoints":
+                data = point_cloud(t, cloud_points(PointCloud.FromString(data))[0], "world")
+            writer.add_message(cids[c.id], t, data, t, sequence=m.sequence)
+        writer.finish()
+    old.unlink()
+
+
+def test_mcap_written_before_names_transforms_and_the_epoch_still_reads(tmp_path, workdirs):
+    from mcap.reader import make_reader
+
+    folder = _toy_with_positions(workdirs[0], "old", ["palm_x", "palm_y", "palm_z", "a", "b"])
+    steps = load_steps(folder)
+    new, _ = read_mcap(folder / "episodes.mcap")
+    _as_written_before(folder / "episodes.mcap")
+    with open(folder / "episodes.mcap", "rb") as f:
+        summary = make_reader(f).get_summary()
+    topics = {c.topic: c.metadata for c in summary.channels.values()}
+    assert "/tf" not in topics and "/observation/named" not in topics and topics["/observation"] == {"dim": "5"}
+    assert summary.statistics.message_start_time == 1
+    old, description = read_mcap(folder / "episodes.mcap")
+    assert old.differences(steps) == [] and new.differences(steps) == []
+    assert old.seeds == new.seeds and "time_base" not in description
+    assert invoke("datasets", "verify", "old").exit_code == 0
+    res = invoke("export", "lerobot", "old", "--out", tmp_path / "lr")
+    assert res.exit_code == 0, res.output
+
+
+def test_mcap_field_names_for_any_dimension_names(workdirs):
+    """Names that are not protobuf identifiers (spaces, a leading digit, repeats) become field
+    names that are (the channel metadata `fields` lists them, `names` keeps the originals);
+    the values are the observation's."""
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    names = ["hand x", "1st", "hand_x", "hand x", "episode_index"]
+    folder = _toy_with_positions(workdirs[0], "odd", names)
+    steps = load_steps(folder)
+    with open(folder / "episodes.mcap", "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        channel = next(c for c in reader.get_summary().channels.values() if c.topic == "/observation/named")
+        fields = json.loads(channel.metadata["fields"])
+        assert json.loads(channel.metadata["names"]) == names
+        assert fields == ["hand_x", "d1st", "hand_x_2", "hand_x_3", "episode_index_2"]
+        msgs = [d for _s, _c, _m, d in reader.iter_decoded_messages(topics=["/observation/named"], log_time_order=True)]
+    assert len(msgs) == len(steps)
+    np.testing.assert_array_equal([[getattr(m, k) for k in fields] for m in msgs], steps.observation)
+    np.testing.assert_array_equal([m.episode_index for m in msgs], steps.episode_index)

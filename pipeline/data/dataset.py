@@ -56,7 +56,8 @@ def write_dataset(folder: str | Path, steps: Steps, meta: dict,
     """Write the three files into `folder` (which must exist)."""
     folder = Path(folder)
     write_mcap(folder / MCAP_FILE, steps, meta["fps"], description_for(meta), progress=progress,
-               obs_names=meta.get("obs_names"), cameras_info=meta.get("cameras"))
+               obs_names=meta.get("obs_names"), cameras_info=meta.get("cameras"),
+               action_names=meta.get("action_names"))
     write_table(folder / TABLE_FILE, steps)
     if steps.initial_states:
         write_initial_states(folder, steps.initial_states)

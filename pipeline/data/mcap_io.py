@@ -2,10 +2,22 @@
 
 One channel per stream (`/observation`, `/action`, `/step`, `/episode`), protobuf messages
 (pipeline.data.proto) whose FileDescriptorSet is the schema record, zstd chunks, full
-indexes and a summary. Log time is dataset time: episodes are laid end to end, one step
-(1/fps) apart, so every timeline is monotonic; the time within an episode is
+indexes and a summary. Log time is a fixed epoch plus dataset time: episodes are laid end to
+end, one step (1/fps) apart, from LOG_TIME_EPOCH (2000-01-01T00:00:00Z; the data's wall time
+is not known for recorded demonstrations, and a fixed base keeps the file a function of the
+data alone), so every timeline is monotonic; the time within an episode is
 `frame_index / fps`, the Parquet table's `timestamp`. An MCAP metadata record named
-`bridger` carries the dataset description (fps, dims, env id) as strings.
+`bridger` carries the dataset description (fps, dims, env id) and the time base
+(`time_base`, `log_time_epoch_ns`, `log_time_step_ns`) as strings. Files written before the
+epoch started rows at 1 ns; the reader takes neither for granted.
+
+Where the dataset names its dimensions, the `/observation` and `/action` channels' metadata
+carries them (`names`, a JSON list, beside `dim`), and `/observation/named` and
+`/action/named` (bridger.named.Observation / Action, one float field per name) carry the same
+values under those names, for viewers that label only what the schema names. Where the
+names include world positions, `/scene/keypoints` (foxglove.PointCloud, one colour a point)
+and `/tf` (foxglove.FrameTransforms: "world" -> a frame per point, named after it) put them
+in Foxglove's 3D panel.
 
 Where the dataset has them, `/episode/initial_state` (bridger.InitialState, at each
 episode's first step) holds the state it started from, and `/camera/NAME`
@@ -31,12 +43,30 @@ METADATA_NAME = "bridger"
 PROFILE = ""  # no ROS profile: plain protobuf
 
 
-def _log_times(n_rows: int, fps: float) -> np.ndarray:
-    """(N,) int64 nanoseconds: row r is logged at r / fps (plus 1 ns so none is zero)."""
-    return (np.arange(n_rows, dtype=np.int64) * int(round(1e9 / fps))) + 1
+LOG_TIME_EPOCH = "2000-01-01T00:00:00Z"
+LOG_TIME_EPOCH_NS = 946_684_800 * 1_000_000_000     # LOG_TIME_EPOCH in ns since 1970 (UTC)
+TIME_BASE = (f"log_time = publish_time = {LOG_TIME_EPOCH} + dataset time: episodes end to end, "
+             "row r at r * log_time_step_ns (1/fps rounded to ns); time within an episode = "
+             "frame_index / fps; the data's wall-clock time is not recorded")
 
 
-def _register(writer: Writer, steps: Steps) -> dict[str, int]:
+def log_step_ns(fps: float) -> int:
+    """The nanoseconds between consecutive rows: 1/fps, rounded."""
+    return int(round(1e9 / fps))
+
+
+def log_times_fit(n_rows: int, fps: float) -> bool:
+    """Whether `n_rows` rows at `fps` get distinct 64-bit log times after the epoch."""
+    step = log_step_ns(fps)
+    return step >= 1 and LOG_TIME_EPOCH_NS + n_rows * step < 2 ** 63
+
+
+def log_times(n_rows: int, fps: float) -> np.ndarray:
+    """(N,) int64 nanoseconds since 1970: row r is logged at LOG_TIME_EPOCH + r / fps."""
+    return LOG_TIME_EPOCH_NS + np.arange(n_rows, dtype=np.int64) * log_step_ns(fps)
+
+
+def _register(writer: Writer, steps: Steps, names: dict[str, list[str] | None]) -> dict[str, int]:
     schema_data = proto.file_descriptor_set()
     dims = {"/observation": steps.obs_dim, "/action": steps.action_dim}
     ids = {}
@@ -44,9 +74,37 @@ def _register(writer: Writer, steps: Steps) -> dict[str, int]:
         schema_id = writer.register_schema(name=f"{proto.PACKAGE}.{message}", encoding="protobuf",
                                            data=schema_data)
         meta = {"dim": str(dims[topic])} if topic in dims else {}
+        if names.get(topic):
+            meta["names"] = json.dumps(list(names[topic]))
         ids[topic] = writer.register_channel(topic=topic, message_encoding="protobuf",
                                              schema_id=schema_id, metadata=meta)
     return ids
+
+
+NAMED_SUFFIX = "/named"
+
+
+def _named_vector_messages(writer: Writer, ids: dict, names: dict[str, list[str] | None]) -> dict:
+    """{topic: (message class, field names)} of the `/observation/named`, `/action/named`
+    channels registered for the vectors whose names are known."""
+    out = {}
+    for topic, message in (("/observation", "Observation"), ("/action", "Action")):
+        if not names.get(topic):
+            continue
+        cls, schema, fields = proto.named_vector(message, list(names[topic]))
+        sid = writer.register_schema(name=f"{proto.NAMED_PACKAGE}.{message}", encoding="protobuf", data=schema)
+        ids[topic + NAMED_SUFFIX] = writer.register_channel(
+            topic=topic + NAMED_SUFFIX, message_encoding="protobuf", schema_id=sid,
+            metadata={"names": json.dumps(list(names[topic])), "fields": json.dumps(fields)})
+        out[topic] = (cls, fields)
+    return out
+
+
+def _named(cls, fields: list[str], e: int, i: int, values: list[float]) -> bytes:
+    msg = cls(episode_index=e, frame_index=i)
+    for f, v in zip(fields, values):
+        setattr(msg, f, v)
+    return msg.SerializeToString()
 
 
 def _episode_messages(steps: Steps, bounds: np.ndarray) -> list[bytes]:
@@ -60,6 +118,7 @@ def _episode_messages(steps: Steps, bounds: np.ndarray) -> list[bytes]:
 
 
 KEYPOINTS_TOPIC = "/scene/keypoints"
+TF_TOPIC = "/tf"
 INITIAL_STATE_TOPIC = "/episode/initial_state"
 CAMERA_PREFIX = "/camera/"
 
@@ -79,20 +138,32 @@ def _initial_state_dict(msg) -> dict:
 
 def write_mcap(path: str | Path, steps: Steps, fps: float, description: dict[str, str],
                progress: Callable[[int], None] | None = None, chunk_size: int = 1 << 20,
-               obs_names: list[str] | None = None, cameras_info: dict | None = None) -> None:
-    """Write `steps` to `path`. `description` goes into the `bridger` metadata record.
+               obs_names: list[str] | None = None, cameras_info: dict | None = None,
+               action_names: list[str] | None = None) -> None:
+    """Write `steps` to `path`. `description` goes into the `bridger` metadata record, with
+    the time base. `obs_names` and `action_names` (one a dimension, or None) go into the
+    vector channels' metadata and name the fields of `/observation/named`, `/action/named`.
     Where `obs_names` name world positions (P_x, P_y, P_z), a `/scene/keypoints` channel
-    (foxglove.PointCloud, frame "world", one message a step) carries them for Foxglove's 3D
-    panel; its channel metadata lists the points in order.
+    (foxglove.PointCloud, frame "world", one message a step, a colour a point) carries them
+    for Foxglove's 3D panel, its channel metadata listing the points and their colours in
+    order, and `/tf` (foxglove.FrameTransforms, one message a step) a frame per point, a
+    child of "world", at the point.
 
     `progress(n)` is called with the number of rows written since the last call.
     """
-    from pipeline.data.foxglove import (CompressedImage, PointCloud, compressed_image, descriptor_set,  # noqa: PLC0415
-                                        keypoint_groups, point_cloud)
+    from pipeline.data.foxglove import (CompressedImage, FrameTransforms, PointCloud, colour_hex,  # noqa: PLC0415
+                                        compressed_image, descriptor_set, frame_transforms, keypoint_groups,
+                                        point_cloud, point_colours)
 
-    groups = keypoint_groups(obs_names)
+    names = {"/observation": obs_names if obs_names and len(obs_names) == steps.obs_dim else None,
+             "/action": action_names if action_names and len(action_names) == steps.action_dim else None}
+    groups = keypoint_groups(names["/observation"])
     cols = [i for _, triple in groups for i in triple]
-    times = _log_times(len(steps), fps).tolist()
+    point_names = [name for name, _ in groups]
+    rgba = point_colours(len(groups))
+    if not log_times_fit(len(steps), fps):
+        raise DataError(f"{path}: {len(steps)} rows at fps {fps} do not fit 64-bit nanosecond log times")
+    times = log_times(len(steps), fps).tolist()
     bounds = steps.episode_bounds()
     ep_msgs = _episode_messages(steps, bounds)
     obs, act = steps.observation.tolist(), steps.action.tolist()
@@ -102,13 +173,20 @@ def write_mcap(path: str | Path, steps: Steps, fps: float, description: dict[str
     with open(path, "wb") as f:
         writer = Writer(f, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         writer.start(profile=PROFILE, library="bridger")
-        ids = _register(writer, steps)
+        ids = _register(writer, steps, names)
+        named = _named_vector_messages(writer, ids, names)
         if groups:
             sid = writer.register_schema(name="foxglove.PointCloud", encoding="protobuf",
                                          data=descriptor_set(PointCloud))
             ids[KEYPOINTS_TOPIC] = writer.register_channel(
                 topic=KEYPOINTS_TOPIC, message_encoding="protobuf", schema_id=sid,
-                metadata={"frame": "world", "points": ",".join(name for name, _ in groups)})
+                metadata={"frame": "world", "points": ",".join(point_names),
+                          "colors": ",".join(colour_hex(c) for c in rgba)})
+            sid = writer.register_schema(name="foxglove.FrameTransforms", encoding="protobuf",
+                                         data=descriptor_set(FrameTransforms))
+            ids[TF_TOPIC] = writer.register_channel(
+                topic=TF_TOPIC, message_encoding="protobuf", schema_id=sid,
+                metadata={"root": "world", "frames": ",".join(point_names)})
         if steps.initial_states:
             sid = writer.register_schema(name=f"{proto.PACKAGE}.InitialState", encoding="protobuf",
                                          data=proto.file_descriptor_set())
@@ -123,7 +201,10 @@ def write_mcap(path: str | Path, steps: Steps, fps: float, description: dict[str
                 ids[CAMERA_PREFIX + cam] = writer.register_channel(
                     topic=CAMERA_PREFIX + cam, message_encoding="protobuf", schema_id=sid,
                     metadata={"frame": cam, "format": formats[cam]})
-        writer.add_metadata(METADATA_NAME, {k: str(v) for k, v in description.items()})
+        writer.add_metadata(METADATA_NAME, {**{k: str(v) for k, v in description.items()},
+                                            "time_base": TIME_BASE, "log_time_epoch": LOG_TIME_EPOCH,
+                                            "log_time_epoch_ns": str(LOG_TIME_EPOCH_NS),
+                                            "log_time_step_ns": str(log_step_ns(fps))})
         starts = set(bounds[:, 0].tolist())
         for r in range(len(steps)):
             t, e, i = times[r], ep_idx[r], frame[r]
@@ -139,9 +220,14 @@ def write_mcap(path: str | Path, steps: Steps, fps: float, description: dict[str
             writer.add_message(ids["/step"], t, proto.StepResult(
                 episode_index=e, frame_index=i, reward=reward[r], terminated=term[r],
                 truncated=trunc[r], success=succ[r]).SerializeToString(), t, sequence=r)
+            for topic, values in (("/observation", obs), ("/action", act)):
+                if topic in named:
+                    writer.add_message(ids[topic + NAMED_SUFFIX], t, _named(*named[topic], e, i, values[r]),
+                                       t, sequence=r)
             if groups:
                 xyz = steps.observation[r, cols].reshape(len(groups), 3)
-                writer.add_message(ids[KEYPOINTS_TOPIC], t, point_cloud(t, xyz, "world"), t, sequence=r)
+                writer.add_message(ids[TF_TOPIC], t, frame_transforms(t, "world", point_names, xyz), t, sequence=r)
+                writer.add_message(ids[KEYPOINTS_TOPIC], t, point_cloud(t, xyz, "world", rgba), t, sequence=r)
             for cam in cameras:
                 writer.add_message(ids[CAMERA_PREFIX + cam], t,
                                    compressed_image(t, steps.frames[cam][r], cam, formats[cam]), t, sequence=r)

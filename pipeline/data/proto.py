@@ -11,8 +11,16 @@ reflection.
                                      as Minari's 64-bit auto-seeds need), has_seed
   bridger.InitialState /episode/initial_state   episode_index, keys, sizes, values: the
                        state the episode started from, key i's sizes[i] values in order
+
+Where a dataset names its dimensions, `named_vector` builds one more message per vector
+(bridger.named.Observation, bridger.named.Action) whose fields are those names (float), so
+a viewer that knows only the schema (Foxglove's plots and raw messages) shows `latch`, not
+`values[27]`; its schema is the dataset's own and travels in the file the same way.
 """
 from __future__ import annotations
+
+import keyword
+import re
 
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
@@ -69,3 +77,48 @@ InitialState = _message_class("InitialState")
 def file_descriptor_set() -> bytes:
     """The serialised FileDescriptorSet that an MCAP protobuf schema record carries."""
     return descriptor_pb2.FileDescriptorSet(file=[FILE_PROTO]).SerializeToString()
+
+
+NAMED_PACKAGE = f"{PACKAGE}.named"
+
+
+def field_names(names: list[str]) -> list[str]:
+    """Protobuf field names for dimension names: every character outside [A-Za-z0-9_] an
+    underscore, a leading digit (or an empty name) prefixed with `d`, repeats suffixed _2, _3,
+    ...; the proto3 JSON names (camelCase) distinct too, since a pool refuses clashes."""
+    out, seen = [], {"episode_index", "frame_index"}
+    json_seen = {_json_name(n) for n in seen}
+    for name in names:
+        base = re.sub(r"[^A-Za-z0-9_]", "_", str(name)) or "d"
+        if base[0].isdigit() or keyword.iskeyword(base):
+            base = f"d{base}" if base[0].isdigit() else f"{base}_"
+        cand, k = base, 1
+        while cand in seen or _json_name(cand) in json_seen:
+            k += 1
+            cand = f"{base}_{k}"
+        seen.add(cand)
+        json_seen.add(_json_name(cand))
+        out.append(cand)
+    return out
+
+
+def _json_name(name: str) -> str:
+    parts = name.split("_")
+    return (parts[0] + "".join(p[:1].upper() + p[1:] for p in parts[1:])).lower()
+
+
+def named_vector(message: str, names: list[str]):
+    """(message class, serialised FileDescriptorSet, field names) of `bridger.named.<message>`:
+    episode_index, frame_index, then one float field per name, in order (field numbers from 3);
+    `message` is "Observation" or "Action". Set field i with `setattr(msg, fields[i], value)`."""
+    fields = field_names(names)
+    fp = descriptor_pb2.FileDescriptorProto(name=f"bridger/named_{message.lower()}.proto",
+                                            package=NAMED_PACKAGE, syntax="proto3")
+    msg = fp.message_type.add(name=message)
+    for number, (fname, ftype) in enumerate([("episode_index", "uint32"), ("frame_index", "uint32")]
+                                            + [(f, "float") for f in fields], start=1):
+        msg.field.add(name=fname, number=number, type=_TYPES[ftype], label=_F.LABEL_OPTIONAL)
+    pool = descriptor_pool.DescriptorPool()
+    pool.Add(fp)
+    cls = message_factory.GetMessageClass(pool.FindMessageTypeByName(f"{NAMED_PACKAGE}.{message}"))
+    return cls, descriptor_pb2.FileDescriptorSet(file=[fp]).SerializeToString(), fields

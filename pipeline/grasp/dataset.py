@@ -435,8 +435,9 @@ def add_foxglove_channels(path: str | Path, steps: Steps) -> None:
     from pipeline.data.foxglove import FrameTransforms, PointCloud, PosesInFrame, descriptor_set  # noqa: PLC0415
 
     classes = {"PointCloud": PointCloud, "PosesInFrame": PosesInFrame, "FrameTransforms": FrameTransforms}
-    ns = int(round(1e9 / FPS))
-    times = np.arange(len(steps), dtype=np.int64) * ns + 1
+    from pipeline.data.mcap_io import log_times  # noqa: PLC0415
+
+    times = log_times(len(steps), FPS)      # the rows' own log times (the epoch + dataset time)
     bounds = steps.episode_bounds()
     poses = pose_from_vec(steps.action.astype(np.float64))
     quats = _quat_xyzw(poses[:, :3, :3])
