@@ -13,7 +13,7 @@ from typing import Callable
 
 import polars as pl
 
-from pipeline.rollout import EpisodeResult, episode_key, policy_chunk_fn, rollout, source_chunk_fn
+from pipeline.rollout import EpisodeResult, KeyPositions, episode_key, policy_chunk_fn, rollout, source_chunk_fn
 
 COLUMNS = ("task", "method", "source", "interpolant", "coupling", "steps", "seed", "episode", "success", "subtasks",
            "return", "length", "roughness", "time_per_chunk_ms")
@@ -40,14 +40,20 @@ def run_episodes(target, steps, seeds, episodes: int, envs: int, device, rrd: Pa
     task = target.task
     rows = []
     rec = None
-    if rrd is not None and rerun_episodes:
-        from pipeline.viz_rollout import new_rrd, rollout_blueprint  # noqa: PLC0415
-
-        rec = new_rrd("bridger_eval", rrd)
-        rec.send_blueprint(rollout_blueprint({f"K{k} ep{e}": f"/eval/K{k}/seed{seeds[0]}/ep{e}" for k in steps
-                                              for e in range(rerun_episodes)}, camera=camera is not None))
     env_list = [task.make(episode_key(seeds[0], first + i)) for i in range(min(envs, episodes))]
+    names = None
     try:
+        if rrd is not None and rerun_episodes:
+            from pipeline.viz_rollout import new_rrd, rollout_blueprint  # noqa: PLC0415
+            from pipeline.viz_scene import eye_of, series_names  # noqa: PLC0415
+
+            rec = new_rrd("bridger_eval", rrd)
+            model = getattr(env_list[0].unwrapped, "model", None)
+            names = series_names(task, model)
+            rec.send_blueprint(rollout_blueprint({f"K{k} ep{e}": f"/eval/K{k}/seed{seeds[0]}/ep{e}" for k in steps
+                                                  for e in range(rerun_episodes)}, camera=camera is not None,
+                                                 eye=eye_of(model, KeyPositions(env_list[0])().values())
+                                                 if model is not None else None))
         for k in steps:
             for seed in seeds:
                 keys = [episode_key(seed, e) for e in range(first, first + episodes)]
@@ -57,7 +63,7 @@ def run_episodes(target, steps, seeds, episodes: int, envs: int, device, rrd: Pa
                 if rec is not None and seed == seeds[0]:
                     from pipeline.viz_rollout import RerunRolloutHook  # noqa: PLC0415
                     hook = RerunRolloutHook(rec, {episode_key(seed, e): f"/eval/K{k}/seed{seed}/ep{e}"
-                                                  for e in range(rerun_episodes)}, task.action_dim, camera)
+                                                  for e in range(rerun_episodes)}, task.action_dim, camera, names)
                 results = rollout(task, env_list, chunk_fn, target.normalizer, target.window, keys, hook=hook,
                                   on_episode=on_episode)
                 rows += [_row(target, k, seed, first + i, r) for i, r in enumerate(results)]

@@ -136,13 +136,15 @@ class RolloutHook:
     def wants(self, key: int) -> bool:
         return False
 
-    def on_reset(self, key: int, obs: np.ndarray, positions: dict[str, np.ndarray]) -> None: ...
+    def on_reset(self, key: int, obs: np.ndarray, positions: dict[str, np.ndarray], env=None) -> None: ...
 
     def on_chunk(self, key: int, env_step: int, intermediates: list[tuple[int, float, np.ndarray]],
                  executed: np.ndarray) -> None: ...
 
     def on_step(self, key: int, env_step: int, action: np.ndarray, reward: float, success: bool,
-                positions: dict[str, np.ndarray], env=None) -> None: ...
+                positions: dict[str, np.ndarray], env=None, obs: np.ndarray | None = None) -> None:
+        """After the env_step-th action (0-based): `positions`, `env` and `obs` are the state it
+        led to (the state at env_step + 1)."""
 
     def on_end(self, key: int, result: EpisodeResult) -> None: ...
 
@@ -156,20 +158,20 @@ class Hooks(RolloutHook):
     def wants(self, key):
         return any(h.wants(key) for h in self.hooks)
 
-    def on_reset(self, key, obs, positions):
+    def on_reset(self, key, obs, positions, env=None):
         for h in self.hooks:
             if h.wants(key):
-                h.on_reset(key, obs, positions)
+                h.on_reset(key, obs, positions, env)
 
     def on_chunk(self, key, env_step, intermediates, executed):
         for h in self.hooks:
             if h.wants(key):
                 h.on_chunk(key, env_step, intermediates, executed)
 
-    def on_step(self, key, env_step, action, reward, success, positions, env=None):
+    def on_step(self, key, env_step, action, reward, success, positions, env=None, obs=None):
         for h in self.hooks:
             if h.wants(key):
-                h.on_step(key, env_step, action, reward, success, positions, env)
+                h.on_step(key, env_step, action, reward, success, positions, env, obs)
 
     def on_end(self, key, result):
         for h in self.hooks:
@@ -234,7 +236,7 @@ def _run_wave(task, envs, chunk_fn, normalizer, window, keys, hook) -> list[Epis
         slot = _Slot(env, key, deque([obs] * to, maxlen=to), result=EpisodeResult(key), logged=hook.wants(key))
         if slot.logged:
             slot.positions = KeyPositions(env)
-            hook.on_reset(key, obs, slot.positions())
+            hook.on_reset(key, obs, slot.positions(), env)
         slots.append(slot)
     space = envs[0].action_space
     bounds = (np.asarray(space.low, np.float64), np.asarray(space.high, np.float64), space.dtype)
@@ -259,7 +261,8 @@ def _run_wave(task, envs, chunk_fn, normalizer, window, keys, hook) -> list[Epis
             r.subtasks = max(r.subtasks, int(count_subtasks(info)) if count_subtasks else int(succ))
             s.actions.append(action)
             if s.logged:
-                hook.on_step(s.key, env_step, action, float(reward), r.success, s.positions(), s.env)
+                hook.on_step(s.key, env_step, action, float(reward), r.success, s.positions(), s.env,
+                             s.history[-1])
             if terminated or truncated:
                 s.done = True
                 r.roughness = roughness(np.asarray(s.actions, dtype=np.float64))

@@ -43,8 +43,12 @@ def _np2(points) -> np.ndarray:
 
 
 def new_recording(application_id: str, path: str | Path, recording_id: str | None = None) -> rr.RecordingStream:
-    """A recording stream (not the global one) that writes to the .rrd file `path`."""
-    rec = rr.RecordingStream(application_id, recording_id=recording_id)
+    """A recording stream (not the global one) that writes to the .rrd file `path`. Rows are
+    batched into chunks for 10 s (Rerun's default, 200 ms, is for live viewing: a rollout
+    recording came out as thousands of tiny chunks, each with its own metadata, three times
+    the size)."""
+    rec = rr.RecordingStream(application_id, recording_id=recording_id,
+                             batcher_config=rr.ChunkBatcherConfig(flush_tick=10.0, flush_num_bytes=8 << 20))
     rec.save(str(path))
     return rec
 

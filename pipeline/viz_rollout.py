@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
@@ -68,19 +69,30 @@ def _strips(chunk: np.ndarray) -> list[np.ndarray]:
 
 
 class RerunRolloutHook(RolloutHook):
-    """Logs the episodes in `episodes` ({key: entity path}) into `rec`."""
+    """Logs the episodes in `episodes` ({key: entity path}) into `rec`.
+
+    Times: the state an episode starts in is at env_step 0, the state after its i-th action
+    (0-based) at env_step i + 1; the i-th action, its reward and success at env_step i. Every
+    row also carries refinement_step: the index the episode's next intermediate will get, so
+    scrubbing refinement_step through chunk c's intermediates shows the state and actions it
+    was planned from, and the scene, actions and executed slice are never blank there.
+    """
 
     def __init__(self, rec: rr.RecordingStream, episodes: dict[int, str], action_dim: int,
-                 camera: tuple | None = None):
-        """`camera`: (CameraSpec, every N env steps), or None for no frames."""
+                 camera: tuple | None = None, names: tuple[Sequence[str], Sequence[str]] | None = None):
+        """`camera`: (CameraSpec, every N env steps), or None for no frames. `names`:
+        (observation names, action names) for the series (default o0.., a0..)."""
         self.rec, self.paths = rec, dict(episodes)
         self.camera, self.camera_every = camera if camera is not None else (None, 0)
         self.palm_path: dict[int, list[np.ndarray]] = {}
         self.refined: dict[int, int] = {}          # intermediates logged so far, per episode
         self.cameras: dict = {}                  # episode key -> Camera, or None where none can render
-        names = [f"a{j}" for j in range(action_dim)]
+        self.scenes: dict = {}                   # id(model) -> MujocoScene
+        obs_names, act_names = names if names is not None else ((), ())
+        self.action_names = list(act_names) if len(act_names) == action_dim else [f"a{j}" for j in range(action_dim)]
+        self.obs_names = list(obs_names)
         for path in self.paths.values():
-            rec.log(f"{path}/action", rr.SeriesLines(names=names), static=True)
+            rec.log(f"{path}/action", rr.SeriesLines(names=self.action_names), static=True)
             rec.log(f"{path}/reward", rr.SeriesLines(names=["reward"]), static=True)
             rec.log(f"{path}/success", rr.SeriesLines(names=["success"]), static=True)
 
@@ -95,10 +107,46 @@ class RerunRolloutHook(RolloutHook):
         if refinement is not None:
             self.rec.set_time(REFINEMENT_TIMELINE, sequence=int(refinement))
 
-    def on_reset(self, key, obs, positions):
+    def _scene(self, env):
+        model = getattr(getattr(env, "unwrapped", env), "model", None)
+        if model is None:
+            return None
+        if id(model) not in self.scenes:
+            from pipeline.viz_scene import MujocoScene  # noqa: PLC0415
+            self.scenes[id(model)] = MujocoScene(model)
+        return self.scenes[id(model)]
+
+    def on_reset(self, key, obs, positions, env=None):
+        path = self.paths[key]
         self.palm_path[key] = []
         self.refined[key] = 0
-        self._log_positions(key, -1, positions)
+        scene = self._scene(env) if env is not None else None
+        if scene is not None:
+            scene.log_geometry(self.rec, f"{path}/scene")
+        self._at(0, refinement=0)
+        self.rec.log(f"{path}/result", rr.TextDocument(f"episode {key}: running (the result appears at its end)"))
+        self._state(key, 0, positions, env, obs)
+
+    def _state(self, key, env_step, positions, env, obs):
+        """The state at env_step: observation, key points, body poses, camera frame."""
+        path = self.paths[key]
+        self._at(env_step, refinement=self.refined.get(key, 0))
+        if obs is not None:
+            obs = np.asarray(obs, np.float64).ravel()
+            if len(self.obs_names) != obs.shape[0]:
+                self.obs_names = [f"o{j}" for j in range(obs.shape[0])]
+                self.rec.log(f"{path}/observation", rr.SeriesLines(names=self.obs_names), static=True)
+            elif env_step == 0:
+                self.rec.log(f"{path}/observation", rr.SeriesLines(names=self.obs_names), static=True)
+            self.rec.log(f"{path}/observation", rr.Scalars(obs))
+        self._log_positions(key, positions)
+        if env is not None:
+            scene = self._scene(env)
+            if scene is not None:
+                scene.log_poses(self.rec, f"{path}/scene", env.unwrapped.data,
+                                {ENV_TIMELINE: env_step, REFINEMENT_TIMELINE: self.refined.get(key, 0)})
+            if self.camera_every > 0 and env_step % self.camera_every == 0:
+                self._log_camera(key, path, env)
 
     def on_chunk(self, key, env_step, intermediates, executed):
         path = self.paths[key]
@@ -112,25 +160,23 @@ class RerunRolloutHook(RolloutHook):
             self.rec.log(f"{path}/chunk/t", rr.Scalars([t]))
             if k == 0:
                 self.rec.log(f"{path}/chunk/source", rr.Tensor(a32, dim_names=["horizon", "action"]))
-        self._at(env_step)
+        # the slice run next, at the chunk's last intermediate (the one it is taken from)
+        self._at(env_step, refinement=max(self.refined.get(key, 0) - 1, 0))
         self.rec.log(f"{path}/chunk/executed", rr.LineStrips2D(_strips(np.asarray(executed, np.float32)),
                                                                 radii=0.01))
 
-    def on_step(self, key, env_step, action, reward, success, positions, env=None):
+    def on_step(self, key, env_step, action, reward, success, positions, env=None, obs=None):
         path = self.paths[key]
-        self._at(env_step)
+        self._at(env_step, refinement=self.refined.get(key, 0))
         self.rec.log(f"{path}/action", rr.Scalars(np.asarray(action, np.float64)))
         self.rec.log(f"{path}/reward", rr.Scalars([float(reward)]))
         self.rec.log(f"{path}/success", rr.Scalars([float(success)]))
-        self._log_positions(key, env_step, positions)
-        if self.camera_every > 0 and env is not None and env_step % self.camera_every == 0:
-            self._log_camera(key, path, env)
+        self._state(key, env_step + 1, positions, env, obs)
 
-    def _log_positions(self, key, env_step, positions):
+    def _log_positions(self, key, positions):
         if not positions:
             return
         path = self.paths[key]
-        self._at(max(env_step, 0))
         for label, p in positions.items():
             self.rec.log(f"{path}/scene/{label}", rr.Points3D(p[None], radii=0.012, labels=[label],
                                                               colors=[_POINT_COLOURS.get(label, (90, 90, 90))]))
@@ -159,20 +205,24 @@ class RerunRolloutHook(RolloutHook):
 
     def on_end(self, key, result: EpisodeResult):
         path = self.paths[key]
-        self._at(result.length)
+        self._at(result.length, refinement=self.refined.get(key, 0))
         self.rec.log(f"{path}/result", rr.TextDocument(
             f"success: {result.success}  \nsub-tasks: {result.subtasks}  \nreturn: {result.ret:.2f}  \n"
             f"length: {result.length}  \nroughness: {result.roughness:.4f}  \n"
             f"time per chunk: {result.time_per_chunk_ms:.2f} ms", media_type="text/markdown"))
+        for scene in self.scenes.values():
+            scene.flush(self.rec, f"{path}/scene")
         cam = self.cameras.pop(key, None)
         if cam is not None:
             cam.close()
         self.palm_path.pop(key, None)
 
 
-def episode_view(path: str, name: str, camera: bool = False) -> rrb.Container:
-    """The views of one logged episode: scene, chunk refinement, actions, reward/success."""
-    scene = [rrb.Spatial3DView(name="scene", origin=f"{path}/scene")]
+def episode_view(path: str, name: str, camera: bool = False, eye=None) -> rrb.Container:
+    """The views of one logged episode: the scene in 3D (and the camera), the chunk's
+    refinement, the executed actions, the observation, reward and success. `eye`: an
+    rrb.EyeControls3D framing the scene (viz_scene.eye_of)."""
+    scene = [rrb.Spatial3DView(name="scene", origin=f"{path}/scene", eye_controls=eye)]
     if camera:
         scene.append(rrb.Spatial2DView(name="camera", origin=f"{path}/camera"))
     return rrb.Horizontal(
@@ -185,15 +235,16 @@ def episode_view(path: str, name: str, camera: bool = False) -> rrb.Container:
         ),
         rrb.Vertical(
             rrb.TimeSeriesView(name="executed actions", origin=f"{path}/action"),
+            rrb.TimeSeriesView(name="observation", origin=f"{path}/observation"),
             rrb.TimeSeriesView(name="reward & success", contents=[f"{path}/reward", f"{path}/success"]),
         ),
-        column_shares=[2, 2, 2],
+        column_shares=[3, 2, 2],
         name=name,
     )
 
 
-def rollout_blueprint(episodes: dict[str, str], camera: bool = False) -> rrb.Blueprint:
+def rollout_blueprint(episodes: dict[str, str], camera: bool = False, eye=None) -> rrb.Blueprint:
     """One tab per logged episode ({tab name: entity path}), timeline env_step."""
-    tabs = [episode_view(path, name, camera) for name, path in episodes.items()]
+    tabs = [episode_view(path, name, camera, eye) for name, path in episodes.items()]
     root = tabs[0] if len(tabs) == 1 else rrb.Tabs(*tabs)
     return rrb.Blueprint(root, rrb.TimePanel(timeline=ENV_TIMELINE), collapse_panels=False)

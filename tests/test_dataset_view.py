@@ -7,53 +7,15 @@ panel opens empty. The queries are resolved here by rerun's own filter (the chun
 `filter(content=...)`), with `$origin` replaced by the view's origin as the viewer does."""
 from __future__ import annotations
 
-from collections import defaultdict
-
 import pytest
 
 from tests.test_train import write_tiny_dataset
+from tests.viewcheck import blueprint_views, matched, query_of, recording
 
 pytest.importorskip("rerun")
 
 
-def _recording(rrd):
-    from rerun.chunk import RrdReader
-
-    reader = RrdReader(str(rrd))
-    (rec,), (bp,) = reader.recordings(), reader.blueprints()
-    return reader, rec, bp
-
-
-def _views(reader, bp) -> dict[str, dict]:
-    """{view id: {class, name, origin, query}} from the recording's blueprint store."""
-    views: dict[str, dict] = defaultdict(dict)
-    for chunk in reader.stream(store=bp).to_chunks():
-        parts = chunk.entity_path.strip("/").split("/")
-        if parts[0] != "view":
-            continue
-        b = chunk.to_record_batch()
-        got = {n: b.column(n).to_pylist()[-1] for n in b.schema.names if ":" in n}
-        v = views[parts[1]]
-        for key, col in (("class", "ViewBlueprint:class_identifier"), ("name", "ViewBlueprint:display_name"),
-                         ("origin", "ViewBlueprint:space_origin"), ("query", "ViewContents:query")):
-            if got.get(col) is not None:
-                v[key] = got[col][0] if key != "query" else list(got[col])
-    return dict(views)
-
-
-def _matched(reader, rec, query: list[str]) -> dict[str, set[str]]:
-    """{entity path: its component columns} of the recording's entities `query` includes,
-    by rerun's entity path filter."""
-    out: dict[str, set[str]] = defaultdict(set)
-    for chunk in reader.stream(store=rec).filter(content=query).to_chunks():
-        out[chunk.entity_path] |= {n for n in chunk.to_record_batch().schema.names if ":" in n}
-    return dict(out)
-
-
-def _query(view: dict) -> list[str]:
-    origin = view.get("origin") or "/"
-    query = view.get("query") or ["$origin/**"]            # a view without contents: its origin's subtree
-    return [q.replace("$origin", origin.rstrip("/") or "") for q in query]
+_recording, _views, _matched, _query = recording, blueprint_views, matched, query_of
 
 
 def test_rerun_filters_take_double_star_only_at_the_end(tmp_path):

@@ -73,7 +73,7 @@ class _Record(RolloutHook):
     def on_chunk(self, key, env_step, intermediates, executed):
         self.chunks.setdefault(key, []).append((env_step, [k for k, _, _ in intermediates]))
 
-    def on_step(self, key, env_step, action, reward, success, positions, env=None):
+    def on_step(self, key, env_step, action, reward, success, positions, env=None, obs=None):
         self.actions.setdefault(key, []).append(np.array(action))
         assert set(positions) == {"palm", "handle", "target"}
 
@@ -123,7 +123,7 @@ def test_dapg_expert_as_bare_source_matches_direct_rollout(shared_data, workdirs
         def wants(self, key):
             return True
 
-        def on_step(self, key, env_step, action, reward, success, positions, env=None):
+        def on_step(self, key, env_step, action, reward, success, positions, env=None, obs=None):
             self.actions.setdefault(key, []).append(np.array(action))
 
     target, hook = evaluate_stage.resolve(cfg, torch.device("cpu")), Actions()
@@ -261,7 +261,7 @@ def test_camera_frames_are_jpeg_on_the_env_step_timeline(workdirs):
             b = chunk.to_record_batch()
             assert "EncodedImage:media_type" in b.schema.names, b.schema.names
             frames += list(zip(b.column("env_step").to_pylist(), b.column("EncodedImage:blob").to_pylist()))
-    assert sorted(f[0] for f in frames) == [0, 100]
+    assert sorted(f[0] for f in frames) == [0, 100, 200]      # the reset state, after steps 100 and 200
     for _, blob in frames:
         data = bytes(blob[0])
         assert data[:3] == b"\xff\xd8\xff" and len(data) < 240 * 320 * 3 / 4   # a JPEG, well under raw
@@ -456,7 +456,8 @@ def test_kitchen_recording_has_the_subtask_key_points(workdirs):
     base = "/eval/K0/seed0/ep0/scene"
     assert {f"{base}/{e}" for e in ("gripper", "palm_path", "microwave", "kettle", "light_switch",
                                     "slide_cabinet")} <= ents
-    assert _rrd_index_values(rrd, f"{base}/gripper", "env_step") == set(range(280))   # one per env step
+    assert _rrd_index_values(rrd, f"{base}/gripper", "env_step") == set(range(281))   # the reset, then each step
+    assert any(e.startswith(f"{base}/bodies/") for e in ents)                           # the arm and the kitchen
 
 
 @pytest.mark.slow
