@@ -54,6 +54,30 @@ def target_entity_path(target: str, seed: int) -> str:
     return f"toy/{target}/target/seed{seed}"
 
 
+def toy_blueprint(specs, steps, seed: int | None = None):
+    """The toy recording's layout: one tab per K, in each a grid of one 2D panel per model
+    (the first seed's, or `seed`'s) showing its samples over the target ring; timeline
+    diffusion_step (k = 0: the source's samples, k = K: the model's output)."""
+    import rerun.blueprint as rrb  # noqa: PLC0415
+
+    seed = specs[0].seed if seed is None else seed
+    shown = [s for s in specs if s.seed == seed]
+    tabs = []
+    for K in steps:
+        views = []
+        for s in shown:
+            if s.method == "ddim" and K > DDIM_MAX_STEPS:
+                continue
+            path = entity_path(s.target, s.source, s.interpolant if s.method == "bridger" else None,
+                               s.gamma_scale, K, s.seed)
+            name = "DDIM" if s.method == "ddim" else f"{s.source} {s.interpolant} d={d_label(s.gamma_scale)}"
+            views.append(rrb.Spatial2DView(name=f"{s.target}: {name}", origin="/",
+                                           contents=[path, target_entity_path(s.target, s.seed)]))
+        tabs.append(rrb.Grid(*views, name=f"K = {K}"))
+    root = rrb.Tabs(*tabs, rrb.TextDocumentView(name="config", origin="/toy/config"))
+    return rrb.Blueprint(root, rrb.TimePanel(timeline="diffusion_step"), collapse_panels=False)
+
+
 # --- one model -----------------------------------------------------------------------------
 
 @dataclass

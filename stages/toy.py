@@ -47,7 +47,8 @@ from pipeline.manifest import make_manifest, manifest_is_current, write_json
 from pipeline.metrics import emd
 from pipeline.toy import SOURCES, TARGETS, sample_target
 from pipeline.toy_study import (DDIM_MAX_STEPS, SCHEMA, ModelResult, derive_seed, entity_path, model_specs, nearest,
-                                seeded_generator, summarize, target_entity_path, train_and_evaluate, write_figures)
+                                seeded_generator, summarize, target_entity_path, toy_blueprint, train_and_evaluate,
+                                write_figures)
 from pipeline.store import output_lock
 from stages.common import StageError, atomic_dir, check_out
 
@@ -236,6 +237,7 @@ def _run_models(cfg: ToyConfig, tmp: Path):
             floors[(target, seed)] = emd(sample_target(target, cfg.n_samples, seeded_generator("floor", seed, target)),
                                          references[(target, seed)])
     rec = viz.new_recording("bridger_toy", tmp / "toy.rrd", recording_id=f"toy-{derive_seed(cfg.resolved())}")
+    rec.send_blueprint(toy_blueprint(specs, cfg.steps))
     viz.log_text(rec, "toy/config", "```\n" + "\n".join(f"{k}: {v}" for k, v in cfg.resolved().items()) + "\n```")
     for (target, seed), pts in references.items():
         viz.log_static_points_2d(rec, target_entity_path(target, seed), pts, colors=[220, 60, 60])
@@ -250,7 +252,7 @@ def _run_models(cfg: ToyConfig, tmp: Path):
             path = entity_path(spec.target, spec.source, spec.interpolant if spec.method == "bridger" else None,
                                spec.gamma_scale, K, spec.seed)
             for k, (_, pts) in enumerate(frames):
-                viz.log_points_2d(rec, path, k, pts)
+                viz.log_points_2d(rec, path, k, pts, colors=[70, 150, 230])   # blue over the red target
             n_logged += 1
         # keep only what the figures need (the figure K, and the final set of every K) in memory
         res.finals = {K: frames[-1][1] for K, frames in res.frames.items()}

@@ -271,6 +271,16 @@ def test_evaluate_a_bare_source_and_a_run_with_rerun(grasp_data, workdirs):
     obj = "box-b"  # the first object of the test split
     assert f"/grasp/{obj}/points" in entities
     assert steps[f"/grasp/{obj}/K1/grasps"] == {0, 1} and steps[f"/grasp/{obj}/K3/grasps"] == {0, 1, 2, 3}
+    # what the viewer shows: a tab per object, a 3D panel per K with the cloud and that K's grasps
+    from tests.viewcheck import blueprint_views, matched, query_of, recording, timelines_of
+    reader, rec, bp = recording(rrd)
+    views = {v["name"]: v for v in blueprint_views(reader, bp).values() if v.get("class") == "3D"}
+    assert {f"{obj}: K = 1", f"{obj}: K = 3"} <= set(views)
+    for k in (1, 3):
+        view = views[f"{obj}: K = {k}"]
+        assert set(matched(reader, rec, query_of(view))) == {f"/grasp/{obj}/points", f"/grasp/{obj}/K{k}/grasps",
+                                                             f"/grasp/{obj}/K{k}/positions"}
+        assert "diffusion_step" in timelines_of(reader, rec, view, "LineStrips3D:strips")
     # a second call with the same config is skipped (the manifest is current)
     mtime = (ev / "episodes.parquet").stat().st_mtime
     r = invoke("evaluate", "g-eval", "--steps", "1,3", "--grasps", 4, "--seeds", "0", "--rerun",

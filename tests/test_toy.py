@@ -237,3 +237,19 @@ def test_gaussian_source_recovers_the_ring():
     assert row["emd_generated"] < 0.5 * row["emd_source"]
     assert row["emd_generated"] < 0.2
     assert row["emd_generated"] < shifted
+
+
+def test_the_recording_shows_each_model_over_the_target_at_each_k(tiny_run):
+    """toy.rrd's blueprint: a tab per K, a 2D panel per model; each panel's query (resolved by
+    rerun's own rules) finds that model's samples on diffusion_step and the target ring."""
+    from tests.viewcheck import blueprint_views, matched, query_of, recording, timelines_of
+
+    reader, rec, bp = recording(tiny_run / "toy.rrd")
+    views = [v for v in blueprint_views(reader, bp).values() if v.get("class") == "2D"]
+    assert len(views) == 3 * 2                 # (DDIM + 2 sources) x K in {1, 3}
+    for v in views:
+        found = matched(reader, rec, query_of(v))
+        samples = [p for p in found if p.endswith("/samples")]
+        assert len(samples) == 1 and "/target/seed0" in " ".join(found), (v["name"], sorted(found))
+        assert "diffusion_step" in timelines_of(reader, rec, {**v, "query": [samples[0]]}, "Points2D:positions")
+    assert {v["name"] for v in views} == {"ring: DDIM", "ring: gaussian power d=0.3", "ring: blurred power d=0.3"}

@@ -100,25 +100,51 @@ def gripper_strips(poses: np.ndarray) -> list[np.ndarray]:
 
 
 class GraspRrd:
+    """grasps.rrd: per object its point cloud (static) and, per K, the sampled grasps at every
+    diffusion step; the blueprint (sent at close, once every object and K is known) gives each
+    object a tab with one 3D panel per K (the cloud and that K's grasps), timeline diffusion_step."""
+
     def __init__(self, path: Path):
         import rerun as rr  # noqa: PLC0415
 
         from pipeline.viz_rollout import new_rrd  # noqa: PLC0415
         self.rr, self.rec = rr, new_rrd("bridger_grasp_eval", path)
+        self.shown: dict[str, list[int]] = {}
 
     def points(self, obj: str, points: np.ndarray) -> None:
-        self.rec.log(f"/grasp/{obj}/points", self.rr.Points3D(points.astype(np.float32), radii=0.002), static=True)
+        self.shown.setdefault(obj, [])
+        self.rec.log(f"/grasp/{obj}/points", self.rr.Points3D(points.astype(np.float32), radii=0.002,
+                                                              colors=[(150, 150, 150)]), static=True)
 
     def hook(self, obj: str, k: int):
+        ks = self.shown.setdefault(obj, [])
+        if k not in ks:
+            ks.append(k)
+
         def on_step(i: int, poses: np.ndarray) -> None:
             self.rec.set_time("diffusion_step", sequence=i)
-            self.rec.log(f"/grasp/{obj}/K{k}/grasps", self.rr.LineStrips3D(gripper_strips(poses), radii=0.001))
+            self.rec.log(f"/grasp/{obj}/K{k}/grasps", self.rr.LineStrips3D(gripper_strips(poses), radii=0.001,
+                                                                           colors=[(60, 140, 230)]))
             self.rec.log(f"/grasp/{obj}/K{k}/positions", self.rr.Points3D(poses[:, :3, 3].astype(np.float32),
-                                                                          radii=0.003))
+                                                                          radii=0.003, colors=[(230, 120, 30)]))
         return on_step
+
+    def blueprint(self):
+        import rerun.blueprint as rrb  # noqa: PLC0415
+
+        tabs = [rrb.Horizontal(*(rrb.Spatial3DView(name=f"{obj}: K = {k}", origin=f"/grasp/{obj}",
+                                                   contents=[f"/grasp/{obj}/points", f"/grasp/{obj}/K{k}/**"])
+                                 for k in ks), name=obj)
+                for obj, ks in self.shown.items() if ks]
+        if not tabs:
+            return None
+        return rrb.Blueprint(rrb.Tabs(*tabs), rrb.TimePanel(timeline="diffusion_step"), collapse_panels=False)
 
     def close(self) -> None:
         from pipeline.viz_rollout import close_rrd  # noqa: PLC0415
+        bp = self.blueprint()
+        if bp is not None:
+            self.rec.send_blueprint(bp)
         close_rrd(self.rec)
 
 
