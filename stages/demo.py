@@ -32,6 +32,7 @@ from pipeline.analysis import demo_report
 from pipeline.analysis.tables import load as load_evaluations
 from pipeline.bridge.ddim import DDIMConfig
 from pipeline.bridge.policy import PolicyConfig
+from pipeline.envs.registry import get_task
 from pipeline.manifest import make_manifest, manifest_is_current, write_json
 from pipeline.settings import (BARE_SOURCES, BUDGETS, EXPERT_TASKS, HEURISTIC_TASKS, SETTING_TASK, SETTINGS, TASK,
                                Budget, Model,
@@ -309,6 +310,9 @@ def _run(cfg: DemoConfig, log: Log | None, start: Start | None) -> DemoResult:
                                      # named after the run it records: another --models choice in the
                                      # same runs folder records another run, not a clash at the end
                                      rerun_episodes=b.rerun_episodes, out=f"{Path(rerun_run).name}-rerun",
+                                     # the camera too, every 4th step at 128 x 128 (about 15 ms a
+                                     # frame in software EGL): a second or two for the whole file
+                                     camera=get_task(tasks[0]).view_camera, camera_every=4, camera_size="128x128",
                                      device=cfg.device,
                                      overwrite=cfg.overwrite, replace_stale=True)
     rerun_folder = jobs.evaluate_all({"evaluate --rerun": rcfg}, 1, skipped, walls, log, start)[0]

@@ -62,6 +62,7 @@ class Task:
     robot_type: str | None = None       # the robot, as LeRobot's info.json `robot_type` names it
     instruction: str | None = None      # what the task asks, in a sentence (LeRobot's task text)
     robot_state_dims: int | None = None  # observation[:N] is the robot's own state, the rest the scene's
+    view_camera: str = "free"           # the camera a rollout recording shows (a model camera or "free")
 
     def state_split(self, obs_dim: int) -> int | None:
         """N where observation[:N] is the robot's own state and observation[N:] the objects'
@@ -115,13 +116,14 @@ class Task:
 ADROIT = "adroit_shadow_hand"
 TASKS: dict[str, Task] = {t.name: t for t in (
     Task("adroit-door", "AdroitHandDoor-v1", 39, 28, 200, robot_type=ADROIT, robot_state_dims=27,
+         view_camera="vil_camera",
          instruction="Open the door: grasp the handle, turn it to undo the latch, and pull the door open."),
     Task("adroit-hammer", "AdroitHandHammer-v1", 46, 26, 200, robot_type=ADROIT, robot_state_dims=26,
-         instruction="Pick up the hammer and drive the nail into the board."),
+         view_camera="vil_camera", instruction="Pick up the hammer and drive the nail into the board."),
     Task("adroit-pen", "AdroitHandPen-v1", 45, 24, 200, robot_type=ADROIT, robot_state_dims=24,
-         instruction="Turn the pen in the hand until it points the way the target does."),
+         view_camera="vil_camera", instruction="Turn the pen in the hand until it points the way the target does."),
     Task("adroit-relocate", "AdroitHandRelocate-v1", 39, 30, 200, robot_type=ADROIT, robot_state_dims=30,
-         instruction="Pick up the ball and move it to the target position."),
+         view_camera="vil_camera", instruction="Pick up the ball and move it to the target position."),
 )}
 
 # Franka Kitchen: the four sub-tasks asked for (D4RL kitchen-complete/-partial's goal; as far
