@@ -23,10 +23,10 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 # The main job on its embedded default (stages/demo.py), nothing downloaded: scripted-expert
-# demos on AdroitHandDoor-v1 -> CVAE -> BRIDGeR (CVAE and heuristic with N(0, 1) spread,
-# Gaussian) and DDIM (x0-prediction) with the same network -> evaluate K = 1, 2, 5, 10 ->
-# report. 11-19 minutes on 2 CPU cores, by CPU (two stages at a time); each stage is skipped when
-# its manifest is current.
+# demos on AdroitHandDoor-v1 -> CVAE -> BRIDGeR (from the CVAE with N(0, 1) spread) and DDIM
+# (x0-prediction), same network, training seeds 0, 1, 2 each -> evaluate K = 1, 2, 5, 10 ->
+# report, and a Rerun recording of two episodes. About 21 minutes on 2 CPU cores (two stages
+# at a time); each stage is skipped when its manifest is current.
 demo: $(STAMP)
 	$(BRIDGER) demo --out $(OUT) --executor $(EXECUTOR)
 
