@@ -17,24 +17,16 @@ BASE = "/eval/K2/seed0/ep0"
 
 @pytest.fixture(scope="module")
 def rollout_rrd(tmp_path_factory):
-    import os
-
     root = tmp_path_factory.mktemp("seen")
     ds, runs = root / "datasets", root / "runs"
     ds.mkdir(), runs.mkdir()
-    old = {k: os.environ.get(k) for k in ("BRIDGER_DATASETS", "BRIDGER_RUNS")}
-    os.environ.update(BRIDGER_DATASETS=str(ds), BRIDGER_RUNS=str(runs))
-    try:
+    with pytest.MonkeyPatch.context() as mp:        # as the workdirs fixture, for the module
+        mp.setenv("BRIDGER_DATASETS", str(ds))
+        mp.setenv("BRIDGER_RUNS", str(runs))
         tiny_run(runs / "tiny")
         res = invoke("evaluate", "tiny", "--steps", "2", "--episodes", 1, "--seeds", "0", "--envs", 1,
                      "--rerun", "--rerun-episodes", 1, "--camera-every", 50, "--camera-size", "32x32")
         assert res.exit_code == 0, res.output
-    finally:
-        for k, v in old.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
     return runs / "tiny" / "eval" / "rollouts.rrd"
 
 
