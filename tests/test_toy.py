@@ -11,13 +11,12 @@ import numpy as np
 import polars as pl
 import pytest
 import torch
-from typer.testing import CliRunner
 
-import cli.app
 from pipeline.metrics import emd, spearman
 from pipeline.toy import (RING_RADIUS, RING_SD, SOURCES, TARGETS, ring_centres, sample_source, sample_target)
 from pipeline import toy_study
 from stages import toy as stage
+from tests.cli import invoke
 
 RERUN = Path(sys.executable).parent / "rerun"
 COLUMNS = ["target", "source", "method", "interpolant", "gamma_scale", "eps_scale", "steps", "seed",
@@ -123,14 +122,10 @@ def test_ddim_beyond_its_timesteps_is_skipped_with_a_note():
 
 # --- the CLI -----------------------------------------------------------------------------
 
-def invoke(args):
-    return CliRunner().invoke(cli.app.load_commands(), args)
-
-
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("toy") / "run"
-    res = invoke(["toy", "--out", str(out), *TINY])
+    res = invoke("toy", "--out", str(out), *TINY)
     assert res.exit_code == 0, res.output + repr(res.exception)
     return out
 
@@ -181,25 +176,25 @@ def test_rrd_verifies_and_holds_every_diffusion_step(tiny_run):
 
 
 def test_same_seed_gives_identical_metrics(tiny_run, tmp_path):
-    res = invoke(["toy", "--out", str(tmp_path / "again"), *TINY])
+    res = invoke("toy", "--out", str(tmp_path / "again"), *TINY)
     assert res.exit_code == 0, res.output + repr(res.exception)
     a = pl.read_parquet(tiny_run / "metrics.parquet")
     b = pl.read_parquet(tmp_path / "again" / "metrics.parquet")
     assert a.equals(b)
-    c = invoke(["toy", "--out", str(tmp_path / "other"), *TINY, "--seeds", "1"])
+    c = invoke("toy", "--out", str(tmp_path / "other"), *TINY, "--seeds", "1")
     assert c.exit_code == 0
     assert not pl.read_parquet(tmp_path / "other" / "metrics.parquet")["emd_generated"].equals(a["emd_generated"])
 
 
 @pytest.mark.slow
 def test_metrics_do_not_depend_on_the_worker_count(tiny_run, tmp_path):
-    res = invoke(["toy", "--out", str(tmp_path / "parallel"), *TINY[:-1], "2"])   # --workers 2
+    res = invoke("toy", "--out", str(tmp_path / "parallel"), *TINY[:-1], "2")   # --workers 2
     assert res.exit_code == 0, res.output + repr(res.exception)
     assert pl.read_parquet(tiny_run / "metrics.parquet").equals(pl.read_parquet(tmp_path / "parallel" / "metrics.parquet"))
 
 
 def test_existing_folder_needs_overwrite(tiny_run):
-    res = invoke(["toy", "--out", str(tiny_run), *TINY, "--seeds", "1"])
+    res = invoke("toy", "--out", str(tiny_run), *TINY, "--seeds", "1")
     assert res.exit_code == 2 and "--overwrite" in res.output
 
 
@@ -217,7 +212,7 @@ def test_existing_folder_needs_overwrite(tiny_run):
 ])
 def test_bad_options_exit_2_before_any_work(tmp_path, args, option):
     out = tmp_path / "bad"
-    res = invoke(["toy", "--out", str(out), *args])
+    res = invoke("toy", "--out", str(out), *args)
     assert res.exit_code == 2, res.output
     assert option in res.output
     assert not out.exists() and not list(tmp_path.iterdir())

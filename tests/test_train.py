@@ -18,9 +18,7 @@ import polars as pl
 import pytest
 import torch
 from safetensors.torch import load_file
-from typer.testing import CliRunner
 
-from cli.app import load_commands
 from pipeline.checkpoint import load_run
 from pipeline.manifest import sha256_file
 from pipeline.data.dataset import build_meta, write_dataset
@@ -28,10 +26,10 @@ from pipeline.data.steps import Episode, Steps
 from pipeline.sources import registry as sources
 from pipeline.training import BatchOrder
 from stages import train as train_stage
+from tests.cli import invoke
 
 REPO = Path(__file__).resolve().parent.parent
 BIN = Path(sys.executable).parent
-runner = CliRunner()
 # tiny nets, one CPU thread (the machine is shared; a bitwise comparison needs one setting)
 MLP = ["--net", "mlp", "--hidden", "32", "--depth", "1", "--threads", "1"]
 SHORT = ["--obs-horizon", "2", "--pred-horizon", "8", "--action-horizon", "4"]
@@ -58,10 +56,6 @@ def tiny(workdirs):
     ds, runs = workdirs
     write_tiny_dataset(ds)
     return runs
-
-
-def invoke(*args: str):
-    return runner.invoke(load_commands(), ["train", "tiny", *args])
 
 
 def said(res) -> str:
@@ -97,7 +91,8 @@ METHODS = {
 @pytest.mark.parametrize("method", list(METHODS))
 def test_every_method_trains_and_writes_its_run_folder(tiny, method):
     args, parts = METHODS[method]
-    res = invoke(*args, *MLP, *SHORT, "--steps", "4", "--batch-size", "8", "--log-every", "2", "--out", "r")
+    res = invoke("train", "tiny", *args, *MLP, *SHORT, "--steps", "4", "--batch-size", "8", "--log-every", "2",
+                 "--out", "r")
     assert res.exit_code == 0, res.output
     run = tiny / "r"
     assert sorted(p.name for p in run.iterdir()) == ["config.json", "manifest.json", "model.safetensors",
@@ -154,7 +149,7 @@ class ShiftSource:
 def test_a_registered_source_kind_is_used_and_hashed(tiny, monkeypatch):
     (tiny / "shift.bin").write_bytes(b"weights")
     monkeypatch.setitem(sources.SOURCE_KINDS, "shift", ShiftSource)
-    res = invoke("--method", "residual", "--source", "shift:0.5", *MLP, *SHORT, "--steps", "3",
+    res = invoke("train", "tiny", "--method", "residual", "--source", "shift:0.5", *MLP, *SHORT, "--steps", "3",
                  "--batch-size", "8", "--out", "s")
     assert res.exit_code == 0, res.output
     assert json.loads((tiny / "s" / "config.json").read_text())["source"] == "shift:0.5"
@@ -174,7 +169,7 @@ def test_a_source_made_for_other_dims_is_a_clear_error(tiny, monkeypatch):
     monkeypatch.setitem(sources.SOURCE_KINDS, "refusing", refusing)
     monkeypatch.setitem(sources.SOURCE_KINDS, "wrong", lambda arg, ctx: WrongShape("0", ctx))
     for ref, words in (("refusing:door", "made for obs_dim 39"), ("wrong:x", "(8, 5)")):
-        res = invoke("--source", ref, *MLP, *SHORT, "--steps", "2")
+        res = invoke("train", "tiny", "--source", ref, *MLP, *SHORT, "--steps", "2")
         assert res.exit_code == 2 and f"--source {ref}" in said(res) and words in said(res), res.output
     assert list(tiny.iterdir()) == []
 
@@ -182,15 +177,15 @@ def test_a_source_made_for_other_dims_is_a_clear_error(tiny, monkeypatch):
 def test_a_fitted_cvae_source_trains_and_one_for_other_horizons_is_refused(tiny):
     fit = ["fit-source", "tiny", "--steps", "2", "--batch-size", "8", "--hidden", "16", "--latent-dim", "2",
            "--obs-horizon", "2", "--action-horizon", "4"]
-    app = load_commands()
     for name, horizon in (("cv8", "8"), ("cv16", "16")):
-        res = runner.invoke(app, [*fit, "--pred-horizon", horizon, "--out", name])
+        res = invoke(*fit, "--pred-horizon", horizon, "--out", name)
         assert res.exit_code == 0, res.output
-    res = invoke("--source", "cvae:cv8+noise=0.1", *MLP, *SHORT, "--steps", "2", "--batch-size", "4", "--out", "b")
+    res = invoke("train", "tiny", "--source", "cvae:cv8+noise=0.1", *MLP, *SHORT, "--steps", "2", "--batch-size", "4",
+                 "--out", "b")
     assert res.exit_code == 0, res.output
     inputs = json.loads((tiny / "b" / "manifest.json").read_text())["inputs"]
     assert inputs["source.weights"]["sha256"] == sha256_file(tiny / "cv8" / "cvae.safetensors")
-    res = invoke("--source", "cvae:cv16", *MLP, *SHORT, "--steps", "2", "--out", "c")
+    res = invoke("train", "tiny", "--source", "cvae:cv16", *MLP, *SHORT, "--steps", "2", "--out", "c")
     assert res.exit_code == 2 and "--source cvae:cv16" in said(res) and "pred_horizon 16" in said(res), res.output
     assert sorted(p.name for p in tiny.iterdir()) == ["b", "cv16", "cv8"]
 
@@ -201,13 +196,13 @@ def test_couplings_train_and_are_refused_where_they_do_not_apply(tiny):
     Gaussian; posterior needs an encoder, and DDIM takes no coupling."""
     fit = ["fit-source", "tiny", "--steps", "2", "--batch-size", "8", "--hidden", "16", "--latent-dim", "2",
            "--obs-horizon", "2", "--pred-horizon", "8", "--action-horizon", "4", "--out", "cv"]
-    assert runner.invoke(load_commands(), fit).exit_code == 0
+    assert invoke(*fit).exit_code == 0
     base = [*MLP, *SHORT, "--steps", "3", "--batch-size", "8"]
     weights = {}
     for coupling, source in (("independent", "cvae:cv"), ("ot", "cvae:cv"), ("posterior", "cvae:cv+noise=0.1"),
                              ("ot", "gaussian")):
         name = f"{coupling}-{source.partition(':')[0]}"
-        res = invoke("--source", source, "--coupling", coupling, *base, "--out", name)
+        res = invoke("train", "tiny", "--source", source, "--coupling", coupling, *base, "--out", name)
         assert res.exit_code == 0, res.output
         config = json.loads((tiny / name / "config.json").read_text())
         assert config["coupling"] == coupling
@@ -218,7 +213,7 @@ def test_couplings_train_and_are_refused_where_they_do_not_apply(tiny):
     for args, says in ((["--source", "gaussian", "--coupling", "posterior"], "--source gaussian has no encoder"),
                        (["--method", "ddim", "--coupling", "ot"], "--method ddim trains with the independent"),
                        (["--coupling", "sinkhorn"], "--coupling 'sinkhorn'")):
-        res = invoke(*args, *base, "--out", "bad")
+        res = invoke("train", "tiny", *args, *base, "--out", "bad")
         assert res.exit_code == 2 and says in said(res), res.output
         assert not (tiny / "bad").exists()
 
@@ -250,7 +245,7 @@ BAD = {
 def test_bad_input_is_a_clear_error_and_leaves_nothing(tiny, case):
     args, words, dataset = BAD[case]
     argv = ["train", dataset or "tiny", *([] if "--net" in args else MLP), *args]
-    res = runner.invoke(load_commands(), argv)
+    res = invoke(*argv)
     assert res.exit_code == 2, res.output
     assert words in said(res), res.output
     assert list(tiny.iterdir()) == []
@@ -259,19 +254,19 @@ def test_bad_input_is_a_clear_error_and_leaves_nothing(tiny, case):
 def test_cuda_device_without_cuda_is_a_clear_error(tiny):
     if torch.cuda.is_available():
         pytest.skip("CUDA is available here")
-    res = invoke("--device", "cuda", *MLP)
+    res = invoke("train", "tiny", "--device", "cuda", *MLP)
     assert res.exit_code == 2 and "CUDA is not available" in said(res)
 
 
 def test_a_finished_run_is_not_overwritten_without_asking(tiny):
     args = [*MLP, *SHORT, "--steps", "2", "--batch-size", "4", "--out", "r"]
-    assert invoke(*args).exit_code == 0
+    assert invoke("train", "tiny", *args).exit_code == 0
     before = tensors(tiny / "r")
-    res = invoke(*args)
+    res = invoke("train", "tiny", *args)
     assert res.exit_code == 2 and "already exists" in said(res) and "--overwrite" in said(res)
-    res = invoke(*args, "--resume")
+    res = invoke("train", "tiny", *args, "--resume")
     assert res.exit_code == 2 and "already finished" in said(res)
-    assert invoke(*args, "--overwrite", "--seed", "1").exit_code == 0
+    assert invoke("train", "tiny", *args, "--overwrite", "--seed", "1").exit_code == 0
     assert not torch.equal(before["input.weight"], tensors(tiny / "r")["input.weight"])
     assert sorted(p.name for p in tiny.iterdir()) == ["r"]
 
@@ -309,11 +304,11 @@ def test_interrupted_run_resumes_to_the_same_bits_in_process(tiny):
         train_stage.train_and_save(train_stage.TrainRunConfig(**base, out="cut"), _stop_after(8))
     state = json.loads((tiny / ".cut.partial" / "resume" / "state.json").read_text())
     assert state["step"] == 6 and not (tiny / "cut").exists()
-    res = invoke(*MLP, *SHORT, "--steps", "12", "--batch-size", "8", "--checkpoint-every", "3",
+    res = invoke("train", "tiny", *MLP, *SHORT, "--steps", "12", "--batch-size", "8", "--checkpoint-every", "3",
                  "--log-every", "2", "--out", "cut")
     assert res.exit_code == 2 and "stopped at step 6" in said(res) and "--resume" in said(res)
-    res = invoke(*MLP, *SHORT, "--steps", "12", "--batch-size", "8", "--log-every", "2", "--out", "cut",
-                 "--lr", "0.01", "--resume")
+    res = invoke("train", "tiny", *MLP, *SHORT, "--steps", "12", "--batch-size", "8", "--log-every", "2",
+                 "--out", "cut", "--lr", "0.01", "--resume")
     assert res.exit_code == 2 and "different settings" in said(res) and "lr 0.0001 there, 0.01 now" in said(res)
     resumed = train_stage.train_and_save(train_stage.TrainRunConfig(**base, out="cut", resume=True))
     assert_bitwise_equal(tensors(ref.folder), tensors(resumed.folder))
@@ -359,7 +354,7 @@ def test_killed_run_resumes_to_bitwise_the_same_weights(tiny):
     done = subprocess.run([str(BIN / "bridger"), "train", "tiny", *KILL_ARGS, "--out", "k", "--resume"],
                           env=_env(tiny), cwd=REPO, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
-    res = invoke(*KILL_ARGS, "--out", "whole")  # uninterrupted, in this process
+    res = invoke("train", "tiny", *KILL_ARGS, "--out", "whole")  # uninterrupted, in this process
     assert res.exit_code == 0, res.output
     assert_bitwise_equal(tensors(tiny / "k"), tensors(tiny / "whole"))
     assert sorted(p.name for p in tiny.iterdir()) == ["k", "whole"]
@@ -384,7 +379,7 @@ def test_two_torchrun_processes_equal_one_process_with_the_same_global_batch(tin
            "--out", "ddp"]
     done = subprocess.run(cmd, env=_env(tiny), cwd=REPO, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
-    res = invoke(*args, "--grad-accum", "2", "--out", "one")
+    res = invoke("train", "tiny", *args, "--grad-accum", "2", "--out", "one")
     assert res.exit_code == 0, res.output
     a, b = tensors(tiny / "ddp"), tensors(tiny / "one")
     assert a.keys() == b.keys()
