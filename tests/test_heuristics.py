@@ -124,7 +124,9 @@ def test_expert_policy_plugs_into_collect():
     eps = collect(task, ex.policy(), episodes=1, sigma=0.0, seed=4)
     assert eps[0].action.shape == (task.max_episode_steps, task.action_dim)
     assert np.abs(eps[0].action).max() <= 1.0
-    assert 0.0 <= success_rate(eps) <= 1.0
+    # the expert opens the door: on this reset (seed 4, noise-free) success first at step 138
+    # of 200 (measured); modes drawn at random succeed on all of seeds 0..49 (above)
+    assert eps[0].success.any() and success_rate(eps) == 1.0
     batch = ex.policy()(np.zeros((3, task.obs_dim)))   # batched: one episode per row
     assert batch.shape == (3, task.action_dim) and np.all(np.abs(batch) <= 1.0)
 

@@ -52,10 +52,29 @@ def test_time_as_float_or_0dim_broadcasts(kind):
 
 
 @pytest.mark.parametrize("kind", ["mlp", "unet"])
-def test_time_changes_the_output(kind):
+def test_time_enters_each_row_through_the_time_embedding_alone(kind):
+    """Row b of the output depends on t[b] alone: changing t[0] moves row 0 (measured max
+    change 0.045 mlp, 0.10 unet, on outputs of size ~1.5; asserted > 1e-3) and leaves the
+    other rows as they were (measured bitwise equal). And t acts only through
+    net.time_embed: given the embedding of 0.9 where that of 0.1 would be, the net gives
+    net(x, 0.9, cond) (measured bitwise equal)."""
+    torch.manual_seed(0)
     net = small(kind)
     x, _, cond = inputs()
-    assert not torch.allclose(net(x, 0.1, cond)["v"], net(x, 0.9, cond)["v"])
+    t = torch.full((B,), 0.1)
+    ref = net(x, t, cond)["v"]
+    later = t.clone()
+    later[0] = 0.9
+    out = net(x, later, cond)["v"]
+    torch.testing.assert_close(out[1:], ref[1:], rtol=0, atol=1e-6)
+    assert (out[0] - ref[0]).abs().max() > 1e-3
+    embedded = net.time_embed(torch.full((B,), 0.9))
+    hook = net.time_embed.register_forward_hook(lambda *_: embedded)
+    try:
+        swapped = net(x, 0.1, cond)["v"]
+    finally:
+        hook.remove()
+    torch.testing.assert_close(swapped, net(x, 0.9, cond)["v"], rtol=0, atol=1e-6)
 
 
 @pytest.mark.parametrize("kind", ["mlp", "unet"])
