@@ -24,25 +24,12 @@ from pipeline.settings import DATA_SIZES
 from pipeline.store import output_lock, runs_dir
 from stages import demo as demo_stage
 from stages.common import StageError, atomic_dir, check_out
+from stages.configs import DataSizeConfig  # the config, light: the CLI reads its defaults
 
 # the figure's lines, as Model.key (their (method, source kind) columns: datasize_report.COLUMNS)
 MODELS = ("bridger-power-cvae", "bridger-power-heuristic", "residual-cvae", "ddim")
 
 Log = Callable[[str], None]
-
-
-@dataclass
-class DataSizeConfig:
-    demos: str | None = None                # the DAPG door demonstrations pickle
-    out: str | None = None                  # default: $BRIDGER_RUNS/paper-datasize[-BUDGET]
-    budget: str = "default"                 # the door-human setting's budget (tiny for a try)
-    sizes: tuple[str, ...] = tuple(DATA_SIZES)
-    steps: int = 80                         # the K of the figure
-    device: str = "auto"
-    threads: int | None = 1
-    workers: int | None = None
-    executor: str = "local"                 # local | ray (pipeline/parallel.py)
-    overwrite: bool = False
 
 
 def out_folder(cfg: DataSizeConfig) -> Path:

@@ -45,6 +45,7 @@ from stages import fit_source as fit_stage
 from stages import report as report_stage
 from stages import train as train_stage
 from stages.common import StageError, atomic_dir, check_out
+from stages.configs import DemoConfig  # the config, light: the CLI reads its defaults
 from stages import jobs
 from stages.demo_data import expert_policy, make_data
 from pipeline.parallel import EXECUTORS, Job, default_workers, probe_ray_address, run_jobs
@@ -52,42 +53,6 @@ from pipeline.parallel import EXECUTORS, Job, default_workers, probe_ray_address
 # (description, total) -> set_done(n): how a stage shows progress
 Start = Callable[[str, "int | None"], Callable[[int], None]]
 Log = Callable[[str], None]
-
-
-@dataclass
-class DemoConfig:
-    out: str | None = None                  # default: $BRIDGER_RUNS/demo-door[-human][-BUDGET]
-    budget: str = "default"
-    setting: str = "door-scripted"
-    demos: str | None = None                # door-human: the DAPG demonstrations pickle
-    policies: str | None = None             # adroit-expert: folder of the DAPG policies (door-v0.pickle, ...)
-    tasks: tuple[str, ...] = EXPERT_TASKS   # adroit-expert: which of them
-    sampler: str = PolicyConfig.sampler     # BRIDGeR's sampler (jump | ode | sde | heun | published)
-    velocity: str = PolicyConfig.velocity   # what BRIDGeR's network predicts (target | decomposed | ...)
-    prediction: str = DDIMConfig().prediction   # what DDIM's network predicts (sample | epsilon | v)
-    gamma_scale: float = 0.03
-    eps_scale: float = 1.0
-    device: str = "auto"
-    # torch CPU threads for training (evaluation uses 1). 1 by default: on a machine that
-    # other jobs load, 2-thread OpenMP barriers made a 20-step training ~50x slower.
-    threads: int | None = 1
-    # independent stages (the trainings, the evaluations) run side by side, this many at a
-    # time, each with `threads` torch threads (None: one per core)
-    workers: int | None = None
-    # the paper's data-size axis: train every model (and the CVAE) on this many windows of the
-    # data, spread evenly over it: small | medium | large (settings.DATA_SIZES) or a number;
-    # None: all of them. Runs get the size in their names; the dataset is shared.
-    data_size: str | None = None
-    # where the independent stages run: "local" (worker processes on this machine) or "ray"
-    # (Ray tasks; RAY_ADDRESS names a cluster, pipeline/parallel.py); no number depends on it
-    executor: str = "local"
-    steps: tuple[int, ...] | None = None    # K evaluated [default: the budget's]
-    models: tuple[str, ...] | None = None   # which of the setting's columns (Model.key) [default: all]
-    # each model trained once per seed (the paper: 3) [default: the budget's]; cells pool the
-    # runs (eval_seeds_of: which evaluation seeds each run meets). Seed 0 keeps the plain run
-    # name, seed t adds "-tT".
-    train_seeds: tuple[int, ...] | None = None
-    overwrite: bool = False
 
 
 @dataclass

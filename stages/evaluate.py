@@ -42,48 +42,13 @@ from pipeline.parallel import Job, run_jobs
 from pipeline.data.windows import WindowSpec
 from pipeline.rollout import EpisodeResult, NonFiniteAction, episode_key, window_from_dict
 from stages.common import StageError, atomic_dir
+from stages.configs import EvalConfig  # the config, light: the CLI reads its defaults
 from pipeline.store import device as resolve_device
 from pipeline.store import threads as torch_threads
 from pipeline.store import find_dataset, find_run, out_path, output_lock, runs_dir, trained_on
 from pipeline.manifest import make_manifest, manifest_is_current, source_inputs, write_json
 
 SOURCE_METHOD = "source"          # the method column of a bare-source evaluation
-
-
-@dataclass
-class EvalConfig:
-    target: str                                   # run folder / name, or a source ref
-    task: str | None = None                       # default: the run's task
-    steps: tuple[int, ...] = (1, 2, 5, 10)
-    sampler: str | None = None                    # a BRIDGeR run: override its trained sampler
-    episodes: int = 10
-    seeds: tuple[int, ...] = (0, 1, 2)
-    envs: int = 10                                # environments stepped together
-    env_workers: int = 1                          # processes, each stepping its block of the episodes
-    rerun: bool = False
-    rerun_episodes: int = 2
-    camera_every: int = 0                         # with rerun: a camera frame every N env steps
-    camera: str | None = None                     # with rerun: that camera (default "free"; alone: every step)
-    camera_size: str = "240x320"                  # HEIGHTxWIDTH of those frames
-    dataset: str | None = None                    # bare sources: the normaliser's dataset
-    out: str | None = None
-    device: str = "auto"
-    obs_horizon: int | None = None                # bare sources (default: the task's window)
-    pred_horizon: int | None = None
-    action_horizon: int | None = None
-    overwrite: bool = False
-    # replace an evaluation of this kind whose manifest is not current (its source code or
-    # weights changed) instead of refusing; a current one is still kept. The demo's own stages
-    # pass it: a stale stage of the pipeline is redone, as a stale training run is.
-    replace_stale: bool = False
-    torch_threads: int | None = None              # default on CPU: 1 (see `run`)
-    grasps: int = 100                             # task grasp: grasps per object and seed
-    splits: tuple[str, ...] = ("test", "unseen")  # task grasp: object splits (stages/grasp.py)
-
-    def __post_init__(self):
-        self.steps = tuple(int(k) for k in self.steps)
-        self.seeds = tuple(int(s) for s in self.seeds)
-        self.splits = (self.splits,) if isinstance(self.splits, str) else tuple(self.splits)
 
 
 @dataclass

@@ -21,21 +21,9 @@ from pipeline.data.steps import DataError
 from pipeline.manifest import make_manifest, sha256_file
 from pipeline.store import find_dataset, output_lock
 from stages.common import StageError, atomic_dir
+from stages.configs import ExportConfig  # the config, light: the CLI reads its defaults
 
 FORMATS = ("lerobot",)
-
-
-@dataclass
-class ExportConfig:
-    """What `bridger export FORMAT NAME --out DIR` was asked."""
-
-    dataset: str
-    out: str
-    format: str = "lerobot"
-    overwrite: bool = False
-    robot_type: str | None = None         # default: the task's robot (pipeline/envs/registry.py), else null
-    task_text: str | None = None          # LeRobot's task; default: the task's instruction, else its name, env id or name
-    data_files_size_in_mb: float = DEFAULT_DATA_FILE_SIZE_IN_MB
 
 
 def _check_out(out: Path, overwrite: bool) -> None:

@@ -28,6 +28,7 @@ from pipeline.grasp.model import GRASP_WINDOW, grasp_windows, is_grasp
 from pipeline.nets import count_params
 from pipeline.sources.cvae import CvaeTrainConfig, fit_cvae, reconstruction_error, resolve_device, save_cvae
 from stages.common import StageError, atomic_dir, check_out
+from stages.configs import FitSourceConfig  # the config, light: the CLI reads its defaults
 from pipeline.store import find_dataset, output_lock, runs_dir
 from pipeline.manifest import make_manifest, manifest_is_current, write_json
 
@@ -36,30 +37,6 @@ FIT_KINDS = ("cvae",)
 NO_FIT_KINDS = {"gaussian": "gaussian", "heuristic": "heuristic", "dapg": "dapg:PATH"}
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 DEFAULT_HORIZONS = (2, 16, 8)
-
-
-@dataclass
-class FitSourceConfig:
-    """What `bridger fit-source` was asked. Horizons None = the dataset's task's defaults."""
-
-    dataset: str
-    kind: str = "cvae"
-    out: str | None = None                  # run name (folder under $BRIDGER_RUNS) or a path
-    obs_horizon: int | None = None
-    pred_horizon: int | None = None
-    action_horizon: int | None = None
-    steps: int = 2000
-    batch_size: int = 256
-    lr: float = 1e-3
-    latent_dim: int = 32
-    hidden: int = 512
-    depth: int = 2
-    beta: float = CvaeTrainConfig.beta
-    seed: int = 0
-    windows: int | None = None
-    episodes: int | None = None
-    device: str = "auto"
-    overwrite: bool = False
 
 
 @dataclass

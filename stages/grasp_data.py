@@ -20,30 +20,12 @@ from pipeline.grasp.acronym import AcronymError
 from pipeline.grasp.decompose import DecompositionError
 from pipeline.grasp.procedural import CATEGORIES, ProceduralError
 from stages.common import StageError, atomic_dir, check_out
+from stages.configs import GraspDataConfig  # the config, light: the CLI reads its defaults
 from pipeline.store import datasets_dir, output_lock
 from pipeline.manifest import make_manifest, write_json
 
 KINDS = ("procedural", "acronym")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
-
-
-@dataclass
-class GraspDataConfig:
-    """What `bridger grasp-data KIND` was asked. ``out``: a dataset name (under
-    $BRIDGER_DATASETS) or a path (anything with a '/')."""
-
-    kind: str
-    out: str
-    objects: int = 64
-    grasps: int = 100
-    points: int = 256
-    seed: int = 0
-    unseen: list = field(default_factory=lambda: ["hammer", "dumbbell"])
-    test_fraction: float = 0.2
-    files: list = field(default_factory=list)
-    meshes: str | None = None
-    retest: bool = False
-    overwrite: bool = False
 
 
 def output_folder(out: str) -> Path:

@@ -29,29 +29,11 @@ from pipeline.envs.registry import TASKS, Task, get_task, task_for_env_id
 from pipeline.sources.dapg import DapgPolicy
 from pipeline.sources.scripted_source import scripted_policy
 from stages.common import StageError, atomic_dir
+from stages.configs import IngestConfig  # the config, light: the CLI reads its defaults
 from pipeline.store import check_name, datasets_dir, output_lock
 from pipeline.manifest import make_manifest, sha256_file, write_json
 
 INGEST_KINDS = ("dapg", "minari", "d4rl", "lerobot", "rollout")
-
-
-@dataclass
-class IngestConfig:
-    """What `bridger ingest` was asked. action_noise None = the policy's own exp(log_std)."""
-
-    source: str
-    name: str
-    task: str | None = None
-    policy: str | None = None
-    episodes: int = 25
-    action_noise: float | None = None
-    seed: int = 0
-    obs_key: str = "observation"
-    fps: float | None = None
-    license: str | None = None
-    overwrite: bool = False
-    camera: str | None = None           # record this camera's frames (a model camera or "free")
-    camera_size: str = "128x128"        # HEIGHTxWIDTH of those frames
 
 
 def parse_source(source: str) -> tuple[str, str]:

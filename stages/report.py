@@ -17,15 +17,9 @@ from pipeline.analysis.tables import cells, load, markdown, plot
 from pipeline.manifest import make_manifest, write_json
 from pipeline.store import output_lock, runs_dir
 from stages.common import StageError, atomic_dir
+from stages.configs import ReportConfig  # the config, light: the CLI reads its defaults
 
 KIND = "report"   # --overwrite replaces only an earlier report (its manifest.json's stage)
-
-
-@dataclass
-class ReportConfig:
-    inputs: tuple[str, ...]
-    out: str | None = None                        # default: $BRIDGER_RUNS/report
-    overwrite: bool = False                       # replace an earlier report at out (never anything else)
 
 
 def _eval_folder(name: str) -> Path:

@@ -39,65 +39,10 @@ from pipeline.store import device as resolve_device
 from pipeline.train_run import Dist, Plan, Progress, TrainOutcome, dist_from_env, execute, resume_state
 from pipeline.training import TrainConfig
 from stages.common import StageError, check_out
+from stages.configs import RUNTIME_FIELDS, TrainRunConfig  # the config, light: the CLI reads its defaults
 
 NETS = ("unet", "mlp", "pointnet")  # pointnet: grasp datasets (PointNet encoder + MLP)
-# options that change how a run is carried out, not what it computes
-RUNTIME_FIELDS = ("device", "threads", "checkpoint_every", "resume", "overwrite")
 KIND = "train"   # --overwrite replaces only an earlier training run (its manifest.json's stage)
-
-
-@dataclass
-class TrainRunConfig:
-    """What `bridger train` was asked. source None = "gaussian" (the only start DDIM takes)."""
-
-    dataset: str
-    method: str = "bridger"
-    source: str | None = None
-    interpolant: str = "power"
-    power: int = 3
-    gamma_scale: float = 0.03
-    eps_scale: float = 1.0
-    velocity: str = PolicyConfig.velocity
-    sampler: str = PolicyConfig.sampler
-    score: bool | None = None                     # bridger: train the score head (None: policy.default_score)
-    times: str = PolicyConfig.times               # bridger: training times, uniform | beta
-    coupling: str = "independent"                 # bridger: training pairs, independent | ot | posterior
-    prediction: str = DDIMConfig().prediction     # ddim: epsilon | sample | v
-    net: str = "unet"
-    down_dims: tuple[int, ...] = (256, 512, 1024)
-    hidden: int = 256
-    depth: int = 3
-    steps: int = 2000
-    batch_size: int = 256
-    lr: float = 1e-4
-    weight_decay: float = 1e-6
-    warmup_steps: int = 500
-    grad_clip: float | None = 1.0
-    grad_accum: int = 1
-    obs_horizon: int = 2
-    pred_horizon: int = 16
-    action_horizon: int = 8
-    windows: int | None = None
-    episodes: int | None = None
-    seed: int = 0
-    log_every: int = 10
-    checkpoint_every: int = 500
-    device: str = "auto"
-    threads: int | None = None
-    out: str | None = None
-    resume: bool = False
-    overwrite: bool = False
-
-    def identity(self) -> dict:
-        """The fields that decide the result (what a resumed run must agree on)."""
-        d = asdict(self)
-        for k in RUNTIME_FIELDS:
-            d.pop(k)
-        d["down_dims"] = list(d["down_dims"])
-        unused = ("hidden", "depth") if self.net == "unet" else ("down_dims",)
-        if d["coupling"] == "independent":
-            d.pop("coupling")       # as every run trained before couplings existed: still current
-        return {**d, **dict.fromkeys(unused)}
 
 
 # ---- resolving the options (every check before anything touches the disk) ----------------------
