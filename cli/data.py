@@ -17,6 +17,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from cli.app import App, app, load_stage
+from stages.configs import IngestConfig, default_of
 
 console = Console()
 datasets_app = App(help="List, inspect and verify datasets under $BRIDGER_DATASETS.",
@@ -40,19 +41,19 @@ def ingest(
     source: str = typer.Argument(..., help="dapg:PATH | minari:ID_OR_PATH | d4rl:PATH | lerobot:DIR | rollout:TASK"),
     name: str = typer.Option(..., "--name", help="dataset name: folder under $BRIDGER_DATASETS"),
     policy: Optional[str] = typer.Option(None, help="for rollout: the policy, dapg:PATH or scripted (the task's scripted expert)"),
-    episodes: int = typer.Option(25, help="for rollout: episodes to collect"),
+    episodes: int = typer.Option(default_of(IngestConfig, "episodes"), help="for rollout: episodes to collect"),
     action_noise: Optional[float] = typer.Option(
-        None, help="for rollout: Gaussian action noise sigma (default: the policy's exp(log_std), scripted: 0; 0 = mean)"),
-    seed: int = typer.Option(0, help="for rollout: seed of episode 0 (episode k resets with seed+k)"),
+       default_of(IngestConfig, "action_noise"), help="for rollout: Gaussian action noise sigma (default: the policy's exp(log_std), scripted: 0; 0 = mean)"),
+    seed: int = typer.Option(default_of(IngestConfig, "seed"), help="for rollout: seed of episode 0 (episode k resets with seed+k)"),
     task: Optional[str] = typer.Option(None, help="registered task (e.g. adroit-door); checks dims"),
-    obs_key: str = typer.Option("observation", help="for Dict observations: the key to keep"),
+    obs_key: str = typer.Option(default_of(IngestConfig, "obs_key"), help="for Dict observations: the key to keep"),
     fps: Optional[float] = typer.Option(None, help="steps per second (default: the task's)"),
     license: Optional[str] = typer.Option(None, "--license", help="license note for meta.json"),
-    overwrite: bool = typer.Option(False, help="replace an existing dataset of that name"),
+    overwrite: bool = typer.Option(default_of(IngestConfig, "overwrite"), help="replace an existing dataset of that name"),
     camera: Optional[str] = typer.Option(
-        None, help="record this camera's frames (a model camera, e.g. vil_camera, or 'free'): rendered live "
+       default_of(IngestConfig, "camera"), help="record this camera's frames (a model camera, e.g. vil_camera, or 'free'): rendered live "
                    "for rollout:, rebuilt from the initial states for dapg: door demos (needs MUJOCO_GL=egl headless)"),
-    camera_size: str = typer.Option("128x128", help="with --camera: HEIGHTxWIDTH of the frames"),
+    camera_size: str = typer.Option(default_of(IngestConfig, "camera_size"), help="with --camera: HEIGHTxWIDTH of the frames"),
 ) -> None:
     """Ingest demonstrations into $BRIDGER_DATASETS/NAME (episodes.mcap, steps.parquet, meta.json;
     initial_states.parquet and frames/CAMERA.parquet where there are any)."""

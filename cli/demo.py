@@ -9,7 +9,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from cli.app import app
-from pipeline.bridge import defaults
+from stages.configs import DataSizeConfig, DemoConfig, comma_list, default_of
 
 console = Console(soft_wrap=True)  # paths stay whole on one line
 
@@ -40,25 +40,25 @@ def _ints(option: str, text: str) -> tuple[int, ...]:
 @app.command("demo")
 def demo(
     out: Optional[str] = typer.Option(None, "--out", help="output folder [default: $BRIDGER_RUNS/demo-door[-BUDGET]]"),
-    budget: str = typer.Option("default", help="tiny (under a minute) | default (door-scripted: <= 15 min on "
+    budget: str = typer.Option(default_of(DemoConfig, "budget"), help="tiny (under a minute) | default (door-scripted: <= 15 min on "
                                                 "2 cores) | paper (door-human, adroit-expert; hours)"),
-    setting: str = typer.Option("door-scripted", help="door-scripted (the embedded scripted expert, nothing "
+    setting: str = typer.Option(default_of(DemoConfig, "setting"), help="door-scripted (the embedded scripted expert, nothing "
                                                        "downloaded) | door-human (the DAPG human demos, --demos) "
                                                        "| adroit-expert (DAPG expert rollouts, --policies) "
                                                        "| kitchen (the scripted Franka Kitchen expert)"),
     demos: Optional[str] = typer.Option(None, help="door-human: the DAPG demonstrations pickle"),
     policies: Optional[str] = typer.Option(None, help="adroit-expert: folder of the DAPG expert policies "
                                                       "(door-v0.pickle, hammer-v0.pickle, ...)"),
-    tasks: str = typer.Option("adroit-door,adroit-hammer,adroit-pen,adroit-relocate",
+    tasks: str = typer.Option(comma_list(default_of(DemoConfig, "tasks")),
                               help="adroit-expert: comma-separated tasks"),
-    sampler: str = typer.Option(defaults.SAMPLER, help="BRIDGeR's sampler: jump | ode | sde | heun | published"),
-    velocity: str = typer.Option(defaults.VELOCITY, help="what BRIDGeR's network predicts: target | decomposed | "
+    sampler: str = typer.Option(default_of(DemoConfig, "sampler"), help="BRIDGeR's sampler: jump | ode | sde | heun | published"),
+    velocity: str = typer.Option(default_of(DemoConfig, "velocity"), help="what BRIDGeR's network predicts: target | decomposed | "
                                                               "standard | endpoints"),
-    prediction: str = typer.Option(defaults.PREDICTION, help="what DDIM's network predicts: sample | epsilon | v"),
-    gamma_scale: float = typer.Option(0.03, help="d in γ(t) = d·sqrt(2t(1−t))"),
-    eps_scale: float = typer.Option(1.0, help="c in ε(t) = c·(1−t) (the SDE's diffusion; unused by the ODE)"),
-    device: str = typer.Option("auto", help="auto | cpu | cuda | cuda:N"),
-    threads: int = typer.Option(1, help="torch CPU threads for fitting and training (evaluation uses 1); "
+    prediction: str = typer.Option(default_of(DemoConfig, "prediction"), help="what DDIM's network predicts: sample | epsilon | v"),
+    gamma_scale: float = typer.Option(default_of(DemoConfig, "gamma_scale"), help="d in γ(t) = d·sqrt(2t(1−t))"),
+    eps_scale: float = typer.Option(default_of(DemoConfig, "eps_scale"), help="c in ε(t) = c·(1−t) (the SDE's diffusion; unused by the ODE)"),
+    device: str = typer.Option(default_of(DemoConfig, "device"), help="auto | cpu | cuda | cuda:N"),
+    threads: int = typer.Option(default_of(DemoConfig, "threads"), help="torch CPU threads for fitting and training (evaluation uses 1); "
                                         "more than 1 is slower on a loaded machine"),
     workers: Optional[int] = typer.Option(None, help="independent stages (trainings, evaluations) run side by "
                                                      "side, this many at a time [default: one per core]"),
@@ -68,13 +68,13 @@ def demo(
     steps: Optional[str] = typer.Option(None, help="K to evaluate, comma list [default: the budget's]"),
     models: Optional[str] = typer.Option(None, help="which columns, comma list of e.g. bridger-power-cvae, "
                                                     "residual-cvae, ddim [default: the setting's all]"),
-    executor: str = typer.Option("local", help="where trainings and evaluations run: local (worker processes) | "
+    executor: str = typer.Option(default_of(DemoConfig, "executor"), help="where trainings and evaluations run: local (worker processes) | "
                                                "ray (Ray tasks; RAY_ADDRESS selects a cluster)"),
     train_seeds: Optional[str] = typer.Option(None, help="train every model once per seed, comma list (the paper: "
                                                          "0,1,2); cells pool the runs and their standard errors "
                                                          "include the spread between them [default: the budget's: "
                                                          "0,1,2 for the door demo's default, else 0]"),
-    overwrite: bool = typer.Option(False, help="redo every stage even where its manifest is current"),
+    overwrite: bool = typer.Option(default_of(DemoConfig, "overwrite"), help="redo every stage even where its manifest is current"),
 ) -> None:
     """Collect demonstrations, fit the CVAE, train BRIDGeR and DDIM (the default budget: from
     the CVAE + noise, three training seeds each; --models adds the heuristic, the Gaussian and
@@ -106,14 +106,14 @@ def datasize(
     demos: str = typer.Option(..., help="the DAPG door demonstrations pickle (door-v0_demos.pickle)"),
     out: Optional[str] = typer.Option(None, "--out", help="report folder [default: $BRIDGER_RUNS/paper-datasize"
                                                           "[-BUDGET]]; each size's run goes beside it as OUT-SIZE"),
-    budget: str = typer.Option("default", help="the door-human setting's budget: tiny | default | paper"),
-    sizes: str = typer.Option("small,medium,large", help="data sizes, comma list"),
-    steps: int = typer.Option(80, help="the K of the figure"),
-    device: str = typer.Option("auto", help="auto | cpu | cuda | cuda:N"),
-    threads: int = typer.Option(1, help="torch CPU threads for fitting and training"),
+    budget: str = typer.Option(default_of(DataSizeConfig, "budget"), help="the door-human setting's budget: tiny | default | paper"),
+    sizes: str = typer.Option(comma_list(default_of(DataSizeConfig, "sizes")), help="data sizes, comma list"),
+    steps: int = typer.Option(default_of(DataSizeConfig, "steps"), help="the K of the figure"),
+    device: str = typer.Option(default_of(DataSizeConfig, "device"), help="auto | cpu | cuda | cuda:N"),
+    threads: int = typer.Option(default_of(DataSizeConfig, "threads"), help="torch CPU threads for fitting and training"),
     workers: Optional[int] = typer.Option(None, help="stages side by side [default: one per core]"),
-    executor: str = typer.Option("local", help="local | ray (RAY_ADDRESS selects a cluster)"),
-    overwrite: bool = typer.Option(False, help="redo every stage even where its manifest is current"),
+    executor: str = typer.Option(default_of(DataSizeConfig, "executor"), help="local | ray (RAY_ADDRESS selects a cluster)"),
+    overwrite: bool = typer.Option(default_of(DataSizeConfig, "overwrite"), help="redo every stage even where its manifest is current"),
 ) -> None:
     """The paper's data-size figure on door: BRIDGeR (CVAE, heuristic), residual and DDIM trained
     on 1,250 / 2,500 / 5,000 windows of the human demos, success at K = 80 beside the paper's."""

@@ -9,6 +9,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from cli.app import app
 from stages.common import StageError
+from stages.configs import EvalConfig, ReportConfig, comma_list, default_of
 
 console = Console()
 
@@ -26,32 +27,32 @@ def evaluate(
                                            "heuristic | gaussian | cvae:RUN | dapg:PATH"),
     task: Optional[str] = typer.Option(None, help="registered task, e.g. adroit-door, or grasp (with --dataset "
                                                   "for a bare grasp source) (default: the run's)"),
-    steps: str = typer.Option("1,2,5,10", help="diffusion steps K, comma-separated (a bare source: K = 0)"),
+    steps: str = typer.Option(comma_list(default_of(EvalConfig, "steps")), help="diffusion steps K, comma-separated (a bare source: K = 0)"),
     sampler: Optional[str] = typer.Option(None, help="a BRIDGeR run: ode | sde | heun | published, instead of "
                                                      "the sampler it was trained with"),
-    episodes: int = typer.Option(10, help="episodes per seed"),
-    seeds: str = typer.Option("0,1,2", help="evaluation seeds; episode e of seed s resets with s*10000+e"),
-    envs: int = typer.Option(10, "--envs", help="environments stepped together (each one's chunk sampled on its own: the episodes do not depend on this)"),
-    env_workers: int = typer.Option(1, "--env-workers", help="processes stepping environments, each its block of "
+    episodes: int = typer.Option(default_of(EvalConfig, "episodes"), help="episodes per seed"),
+    seeds: str = typer.Option(comma_list(default_of(EvalConfig, "seeds")), help="evaluation seeds; episode e of seed s resets with s*10000+e"),
+    envs: int = typer.Option(default_of(EvalConfig, "envs"), "--envs", help="environments stepped together (each one's chunk sampled on its own: the episodes do not depend on this)"),
+    env_workers: int = typer.Option(default_of(EvalConfig, "env_workers"), "--env-workers", help="processes stepping environments, each its block of "
                                                              "the episodes (results as with 1)"),
-    rerun: bool = typer.Option(False, "--rerun", help="write rollouts.rrd (diffusion intermediates, actions, scene)"),
-    rerun_episodes: int = typer.Option(2, help="with --rerun: episodes of the first seed logged at every K"),
-    camera_every: int = typer.Option(0, help="with --rerun: an offscreen camera frame every N env steps (slow)"),
+    rerun: bool = typer.Option(default_of(EvalConfig, "rerun"), "--rerun", help="write rollouts.rrd (diffusion intermediates, actions, scene)"),
+    rerun_episodes: int = typer.Option(default_of(EvalConfig, "rerun_episodes"), help="with --rerun: episodes of the first seed logged at every K"),
+    camera_every: int = typer.Option(default_of(EvalConfig, "camera_every"), help="with --rerun: an offscreen camera frame every N env steps (slow)"),
     camera: Optional[str] = typer.Option(None, help="with --rerun: the camera to record (a model camera, e.g. "
                                                     "vil_camera, or 'free'); alone it means every step"),
-    camera_size: str = typer.Option("240x320", help="with --camera: HEIGHTxWIDTH of the frames"),
+    camera_size: str = typer.Option(default_of(EvalConfig, "camera_size"), help="with --camera: HEIGHTxWIDTH of the frames"),
     dataset: Optional[str] = typer.Option(None, help="bare sources: the dataset whose normaliser to use "
                                                      "(default: identity obs, the env's [-1, 1] actions)"),
     out: Optional[str] = typer.Option(None, help="output: name under $BRIDGER_RUNS or a path "
                                                  "(default RUN/eval or eval-SOURCE)"),
-    device: str = typer.Option("auto", help="auto | cpu | cuda | cuda:N"),
+    device: str = typer.Option(default_of(EvalConfig, "device"), help="auto | cpu | cuda | cuda:N"),
     obs_horizon: Optional[int] = typer.Option(None, help="bare sources: observations seen (default: the task's)"),
     pred_horizon: Optional[int] = typer.Option(None, help="bare sources: actions per chunk"),
     action_horizon: Optional[int] = typer.Option(None, help="bare sources: actions executed per chunk"),
     threads: Optional[int] = typer.Option(None, help="torch intra-op threads (default on CPU: 1)"),
-    grasps: int = typer.Option(100, help="task grasp: grasps generated per object and seed"),
-    split: str = typer.Option("test,unseen", help="task grasp: object splits, comma list of train, test, unseen"),
-    overwrite: bool = typer.Option(False, help="replace an existing output folder"),
+    grasps: int = typer.Option(default_of(EvalConfig, "grasps"), help="task grasp: grasps generated per object and seed"),
+    split: str = typer.Option(comma_list(default_of(EvalConfig, "splits")), help="task grasp: object splits, comma list of train, test, unseen"),
+    overwrite: bool = typer.Option(default_of(EvalConfig, "overwrite"), help="replace an existing output folder"),
 ) -> None:
     """Roll out a trained run (or a bare source, K = 0) and write episodes.parquet, summary.json.
     On a grasp run (or --task grasp --dataset D): N grasps per object, MuJoCo-tested, with EMD."""
@@ -93,7 +94,7 @@ def evaluate(
 def report(
     inputs: List[str] = typer.Argument(..., help="evaluation folders, or runs (their eval/ is used)"),
     out: Optional[str] = typer.Option(None, help="output folder (default $BRIDGER_RUNS/report)"),
-    overwrite: bool = typer.Option(False, help="replace an earlier report at --out (never any other folder)"),
+    overwrite: bool = typer.Option(default_of(ReportConfig, "overwrite"), help="replace an earlier report at --out (never any other folder)"),
 ) -> None:
     """A table in the layout of the paper's Table I and a success-vs-K plot."""
     from stages import report as stage  # noqa: PLC0415

@@ -7,6 +7,7 @@ import typer
 from rich.console import Console
 
 from cli.app import App, app
+from stages.configs import ACRONYM_TEST_FRACTION, GraspDataConfig, comma_list, default_of
 
 console = Console(soft_wrap=True)
 grasp_app = App(help="Build grasp datasets: one episode per object, one step per good grasp "
@@ -28,13 +29,13 @@ def _report(folder) -> None:
 @grasp_app.command("procedural")
 def procedural(
     out: str = typer.Option(..., "--out", help="dataset name under $BRIDGER_DATASETS, or a path"),
-    objects: int = typer.Option(64, help="number of objects (categories in turn)"),
-    grasps: int = typer.Option(100, help="good grasps kept per object (at most)"),
-    points: int = typer.Option(256, help="points per point cloud"),
-    seed: int = typer.Option(0, help="seed of the objects, clouds and grasps"),
-    unseen: str = typer.Option("hammer,dumbbell", help="categories held out of training (split 'unseen')"),
-    test_fraction: float = typer.Option(0.2, help="fraction of each seen category's objects in split 'test'"),
-    overwrite: bool = typer.Option(False, help="replace an existing dataset there"),
+    objects: int = typer.Option(default_of(GraspDataConfig, "objects"), help="number of objects (categories in turn)"),
+    grasps: int = typer.Option(default_of(GraspDataConfig, "grasps"), help="good grasps kept per object (at most)"),
+    points: int = typer.Option(default_of(GraspDataConfig, "points"), help="points per point cloud"),
+    seed: int = typer.Option(default_of(GraspDataConfig, "seed"), help="seed of the objects, clouds and grasps"),
+    unseen: str = typer.Option(comma_list(default_of(GraspDataConfig, "unseen")), help="categories held out of training (split 'unseen')"),
+    test_fraction: float = typer.Option(default_of(GraspDataConfig, "test_fraction"), help="fraction of each seen category's objects in split 'test'"),
+    overwrite: bool = typer.Option(default_of(GraspDataConfig, "overwrite"), help="replace an existing dataset there"),
 ) -> None:
     """Procedural objects (boxes, cylinders, spheres, mugs, hammers, Ls, dumbbells, tables) with
     antipodal grasps labelled by the MuJoCo grasp test."""
@@ -54,12 +55,12 @@ def acronym(
     files: List[str] = typer.Argument(..., help="ACRONYM grasp files (.h5)"),
     meshes: str = typer.Option(..., "--meshes", help="the ACRONYM root: object/file paths (meshes/...) are joined to it"),
     out: str = typer.Option(..., "--out", help="dataset name under $BRIDGER_DATASETS, or a path"),
-    grasps: int = typer.Option(100, help="labelled-good grasps kept per object (at most)"),
-    points: int = typer.Option(256, help="points per point cloud"),
-    seed: int = typer.Option(0, help="seed of the clouds and the grasp order"),
-    test_fraction: float = typer.Option(0.0, help="fraction of each category's objects in split 'test'"),
-    retest: bool = typer.Option(False, help="keep only grasps that also pass the MuJoCo test"),
-    overwrite: bool = typer.Option(False, help="replace an existing dataset there"),
+    grasps: int = typer.Option(default_of(GraspDataConfig, "grasps"), help="labelled-good grasps kept per object (at most)"),
+    points: int = typer.Option(default_of(GraspDataConfig, "points"), help="points per point cloud"),
+    seed: int = typer.Option(default_of(GraspDataConfig, "seed"), help="seed of the clouds and the grasp order"),
+    test_fraction: float = typer.Option(ACRONYM_TEST_FRACTION, help="fraction of each category's objects in split 'test'"),
+    retest: bool = typer.Option(default_of(GraspDataConfig, "retest"), help="keep only grasps that also pass the MuJoCo test"),
+    overwrite: bool = typer.Option(default_of(GraspDataConfig, "overwrite"), help="replace an existing dataset there"),
 ) -> None:
     """ACRONYM objects: meshes decomposed with CoACD (cached), ACRONYM's own success labels."""
     from cli.data import progress_bars

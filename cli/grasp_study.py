@@ -7,24 +7,25 @@ import typer
 from rich.console import Console
 
 from cli.app import app
-from pipeline.bridge import defaults
+from stages.configs import default_of
+from stages.grasp_study import GraspStudyConfig  # light: no torch
 
 console = Console(soft_wrap=True)
 
 
 @app.command("grasp-study")
 def grasp_study(
-    budget: str = typer.Option("default", help="tiny (seconds, for tests) | default (the measured run)"),
+    budget: str = typer.Option(default_of(GraspStudyConfig, "budget"), help="tiny (seconds, for tests) | default (the measured run)"),
     out: Optional[str] = typer.Option(None, "--out", help="output folder [default: $BRIDGER_RUNS/grasp-study[-BUDGET]]"),
-    gamma_scale: float = typer.Option(0.3, help="d in γ(t) = d·sqrt(2t(1−t)) (the paper's grasp setting: 0.3)"),
-    eps_scale: float = typer.Option(1.0, help="c in ε(t) = c·(1−t)"),
-    sampler: str = typer.Option(defaults.SAMPLER, help="BRIDGeR's sampler: jump | ode | sde | heun | published"),
-    device: str = typer.Option("auto", help="auto | cpu | cuda | cuda:N"),
-    threads: int = typer.Option(1, help="torch CPU threads for fitting and training"),
-    seed: int = typer.Option(0, help="seed of the dataset, the CVAE and every model"),
+    gamma_scale: float = typer.Option(default_of(GraspStudyConfig, "gamma_scale"), help="d in γ(t) = d·sqrt(2t(1−t)) (the paper's grasp setting: 0.3)"),
+    eps_scale: float = typer.Option(default_of(GraspStudyConfig, "eps_scale"), help="c in ε(t) = c·(1−t)"),
+    sampler: str = typer.Option(default_of(GraspStudyConfig, "sampler"), help="BRIDGeR's sampler: jump | ode | sde | heun | published"),
+    device: str = typer.Option(default_of(GraspStudyConfig, "device"), help="auto | cpu | cuda | cuda:N"),
+    threads: int = typer.Option(default_of(GraspStudyConfig, "threads"), help="torch CPU threads for fitting and training"),
+    seed: int = typer.Option(default_of(GraspStudyConfig, "seed"), help="seed of the dataset, the CVAE and every model"),
     workers: Optional[int] = typer.Option(None, help="trainings side by side [default: one per core]"),
-    executor: str = typer.Option("local", help="local (worker processes) | ray (Ray tasks; RAY_ADDRESS: a cluster)"),
-    overwrite: bool = typer.Option(False, help="redo every stage even where its manifest is current"),
+    executor: str = typer.Option(default_of(GraspStudyConfig, "executor"), help="local (worker processes) | ray (Ray tasks; RAY_ADDRESS: a cluster)"),
+    overwrite: bool = typer.Option(default_of(GraspStudyConfig, "overwrite"), help="redo every stage even where its manifest is current"),
 ) -> None:
     """Procedural grasp dataset -> CVAE -> BRIDGeR (CVAE, heuristic, Gaussian; Power3 and Linear),
     DDIM and residual -> evaluation at each K -> report (Tables II / VI / VII layout)."""

@@ -8,6 +8,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from cli.app import app
+from stages.configs import FitSourceConfig, default_of
 
 console = Console(soft_wrap=True)  # paths stay whole on one line
 
@@ -15,23 +16,23 @@ console = Console(soft_wrap=True)  # paths stay whole on one line
 @app.command("fit-source")
 def fit_source(
     dataset: str = typer.Argument(..., help="dataset name under $BRIDGER_DATASETS, or a path to one"),
-    kind: str = typer.Option("cvae", "--kind", help="source to fit: cvae (gaussian, heuristic, dapg need no fit)"),
+    kind: str = typer.Option(default_of(FitSourceConfig, "kind"), "--kind", help="source to fit: cvae (gaussian, heuristic, dapg need no fit)"),
     out: Optional[str] = typer.Option(None, "--out", help="run name under $BRIDGER_RUNS (or a path) (default: KIND-DATASET)"),
     obs_horizon: Optional[int] = typer.Option(None, help="observations per window (default: the task's, else 2)"),
     pred_horizon: Optional[int] = typer.Option(None, help="actions predicted per window (default: the task's, else 16)"),
     action_horizon: Optional[int] = typer.Option(None, help="actions executed per window (default: the task's, else 8)"),
-    steps: int = typer.Option(2000, help="training steps"),
-    batch_size: int = typer.Option(256, help="windows per step"),
-    lr: float = typer.Option(1e-3, help="peak AdamW learning rate (warm-up, then cosine to 0)"),
-    latent_dim: int = typer.Option(32, help="CVAE latent size"),
-    hidden: int = typer.Option(512, help="MLP width (1024 gives the paper's ~3M parameters)"),
-    depth: int = typer.Option(2, help="hidden layers in the encoder and in the decoder"),
-    beta: float = typer.Option(1.0, help="KL weight per action element (decoder variance beta/2)"),
-    seed: int = typer.Option(0, help="seed of the weights, batches, latents and subsets"),
+    steps: int = typer.Option(default_of(FitSourceConfig, "steps"), help="training steps"),
+    batch_size: int = typer.Option(default_of(FitSourceConfig, "batch_size"), help="windows per step"),
+    lr: float = typer.Option(default_of(FitSourceConfig, "lr"), help="peak AdamW learning rate (warm-up, then cosine to 0)"),
+    latent_dim: int = typer.Option(default_of(FitSourceConfig, "latent_dim"), help="CVAE latent size"),
+    hidden: int = typer.Option(default_of(FitSourceConfig, "hidden"), help="MLP width (1024 gives the paper's ~3M parameters)"),
+    depth: int = typer.Option(default_of(FitSourceConfig, "depth"), help="hidden layers in the encoder and in the decoder"),
+    beta: float = typer.Option(default_of(FitSourceConfig, "beta"), help="KL weight per action element (decoder variance beta/2)"),
+    seed: int = typer.Option(default_of(FitSourceConfig, "seed"), help="seed of the weights, batches, latents and subsets"),
     windows: Optional[int] = typer.Option(None, help="keep this many training windows (spread evenly)"),
     episodes: Optional[int] = typer.Option(None, help="keep this many episodes (spread evenly)"),
-    device: str = typer.Option("auto", help="auto | cpu | cuda[:N]"),
-    overwrite: bool = typer.Option(False, help="refit and replace an existing run"),
+    device: str = typer.Option(default_of(FitSourceConfig, "device"), help="auto | cpu | cuda[:N]"),
+    overwrite: bool = typer.Option(default_of(FitSourceConfig, "overwrite"), help="refit and replace an existing run"),
 ) -> None:
     """Fit a CVAE source on DATASET into $BRIDGER_RUNS/NAME; use it as the source `cvae:NAME`."""
     from stages import fit_source as stage  # noqa: PLC0415  (torch is imported only when asked)

@@ -17,8 +17,8 @@ from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, 
                            TimeRemainingColumn)
 
 from cli.app import app
-from pipeline.bridge import defaults
 from pipeline.errors import UserError
+from stages.configs import TrainRunConfig, comma_list, default_of
 
 console = Console()
 
@@ -80,56 +80,56 @@ def _progress(enabled: bool):
 @app.command("train")
 def train(
     dataset: str = typer.Argument(..., help="dataset name under $BRIDGER_DATASETS, or a dataset folder"),
-    method: str = typer.Option("bridger", help="bridger | ddim | residual"),
+    method: str = typer.Option(default_of(TrainRunConfig, "method"), help="bridger | ddim | residual"),
     source: Optional[str] = typer.Option(
-        None, help="bridger/residual start: gaussian | cvae:RUN | heuristic | dapg:PATH [default: gaussian]"),
-    interpolant: str = typer.Option("power", help="linear | power (α = (1−t)^m)"),
-    power: int = typer.Option(3, help="m of the power interpolant"),
-    gamma_scale: float = typer.Option(0.03, help="d in γ(t) = d·sqrt(2t(1−t))"),
-    eps_scale: float = typer.Option(1.0, help="c in ε(t) = c·(1−t) (the SDE sampler's diffusion)"),
-    velocity: str = typer.Option(defaults.VELOCITY,
+       default_of(TrainRunConfig, "source"), help="bridger/residual start: gaussian | cvae:RUN | heuristic | dapg:PATH [default: gaussian]"),
+    interpolant: str = typer.Option(default_of(TrainRunConfig, "interpolant"), help="linear | power (α = (1−t)^m)"),
+    power: int = typer.Option(default_of(TrainRunConfig, "power"), help="m of the power interpolant"),
+    gamma_scale: float = typer.Option(default_of(TrainRunConfig, "gamma_scale"), help="d in γ(t) = d·sqrt(2t(1−t))"),
+    eps_scale: float = typer.Option(default_of(TrainRunConfig, "eps_scale"), help="c in ε(t) = c·(1−t) (the SDE sampler's diffusion)"),
+    velocity: str = typer.Option(default_of(TrainRunConfig, "velocity"),
                                  help="bridger: what the network predicts: target (a1) | decomposed (v) | "
                                       "standard (b) | endpoints (a0, a1)"),
     score: Optional[bool] = typer.Option(None, "--score/--no-score",
                                          help="bridger: train the score head ŝ [default: where the sampler needs it "
                                               "(sde, published) or --gamma-scale >= 0.1]"),
-    times: str = typer.Option(defaults.TIMES,
+    times: str = typer.Option(default_of(TrainRunConfig, "times"),
                               help="bridger: training times: uniform (t ~ U(0,1)) | beta (uniform in β(t))"),
-    coupling: str = typer.Option("independent",
+    coupling: str = typer.Option(default_of(TrainRunConfig, "coupling"),
                                  help="bridger: which source draw a demonstrated chunk is trained with: "
                                       "independent (a0 ~ π0(·|obs)) | ot (minibatch optimal transport among a "
                                       "window's 8 nearest windows) | posterior (a CVAE's q(z|a1, obs); "
                                       "sampling always draws from the prior)"),
-    sampler: str = typer.Option(defaults.SAMPLER,
+    sampler: str = typer.Option(default_of(TrainRunConfig, "sampler"),
                                 help="bridger: jump | ode | sde | heun | published (recorded for evaluation; "
                                      "`bridger evaluate --sampler` overrides it; see README)"),
-    prediction: str = typer.Option(defaults.PREDICTION,
+    prediction: str = typer.Option(default_of(TrainRunConfig, "prediction"),
                                    help="ddim: what the network predicts: sample (x0) | epsilon | v"),
-    net: str = typer.Option("unet", help="unet | mlp (a grasp dataset always trains the pointnet net, "
+    net: str = typer.Option(default_of(TrainRunConfig, "net"), help="unet | mlp (a grasp dataset always trains the pointnet net, "
                                          "window 1/1/1; --hidden/--depth size its MLP)"),
-    down_dims: str = typer.Option("256,512,1024", help="U-Net widths per level, comma list"),
-    hidden: int = typer.Option(256, help="MLP width"),
-    depth: int = typer.Option(3, help="MLP residual blocks"),
-    steps: int = typer.Option(2000, help="optimizer steps"),
-    batch_size: int = typer.Option(256, help="global batch (split over processes and --grad-accum)"),
-    lr: float = typer.Option(1e-4, help="peak AdamW learning rate"),
-    weight_decay: float = typer.Option(1e-6, help="AdamW weight decay"),
-    warmup_steps: int = typer.Option(500, help="linear warm-up steps before the cosine decay"),
-    grad_accum: int = typer.Option(1, help="micro-batches per process per step"),
-    obs_horizon: int = typer.Option(2, help="observations the model sees"),
-    pred_horizon: int = typer.Option(16, help="actions the model predicts"),
-    action_horizon: int = typer.Option(8, help="actions executed of each prediction"),
+    down_dims: str = typer.Option(comma_list(default_of(TrainRunConfig, "down_dims")), help="U-Net widths per level, comma list"),
+    hidden: int = typer.Option(default_of(TrainRunConfig, "hidden"), help="MLP width"),
+    depth: int = typer.Option(default_of(TrainRunConfig, "depth"), help="MLP residual blocks"),
+    steps: int = typer.Option(default_of(TrainRunConfig, "steps"), help="optimizer steps"),
+    batch_size: int = typer.Option(default_of(TrainRunConfig, "batch_size"), help="global batch (split over processes and --grad-accum)"),
+    lr: float = typer.Option(default_of(TrainRunConfig, "lr"), help="peak AdamW learning rate"),
+    weight_decay: float = typer.Option(default_of(TrainRunConfig, "weight_decay"), help="AdamW weight decay"),
+    warmup_steps: int = typer.Option(default_of(TrainRunConfig, "warmup_steps"), help="linear warm-up steps before the cosine decay"),
+    grad_accum: int = typer.Option(default_of(TrainRunConfig, "grad_accum"), help="micro-batches per process per step"),
+    obs_horizon: int = typer.Option(default_of(TrainRunConfig, "obs_horizon"), help="observations the model sees"),
+    pred_horizon: int = typer.Option(default_of(TrainRunConfig, "pred_horizon"), help="actions the model predicts"),
+    action_horizon: int = typer.Option(default_of(TrainRunConfig, "action_horizon"), help="actions executed of each prediction"),
     windows: Optional[int] = typer.Option(None, help="train on this many windows (spread, seeded)"),
     episodes: Optional[int] = typer.Option(None, help="train on this many episodes (spread, seeded)"),
-    seed: int = typer.Option(0, help="seed of the weights, the batch order and every sample"),
-    log_every: int = typer.Option(10, help="steps between rows of train.parquet"),
-    checkpoint_every: int = typer.Option(500, help="steps between resumable checkpoints"),
-    device: str = typer.Option("auto", help="auto (CUDA when available) | cpu | cuda | cuda:N"),
+    seed: int = typer.Option(default_of(TrainRunConfig, "seed"), help="seed of the weights, the batch order and every sample"),
+    log_every: int = typer.Option(default_of(TrainRunConfig, "log_every"), help="steps between rows of train.parquet"),
+    checkpoint_every: int = typer.Option(default_of(TrainRunConfig, "checkpoint_every"), help="steps between resumable checkpoints"),
+    device: str = typer.Option(default_of(TrainRunConfig, "device"), help="auto (CUDA when available) | cpu | cuda | cuda:N"),
     threads: Optional[int] = typer.Option(None, help="torch CPU threads [default: torch's]"),
     out: Optional[str] = typer.Option(None, "--out", help="run name under $BRIDGER_RUNS "
                                       "[default: DATASET-METHOD[-SOURCE]-sSEED]"),
-    resume: bool = typer.Option(False, help="continue the interrupted run of this name"),
-    overwrite: bool = typer.Option(False, help="replace a finished (or interrupted) run of this name"),
+    resume: bool = typer.Option(default_of(TrainRunConfig, "resume"), help="continue the interrupted run of this name"),
+    overwrite: bool = typer.Option(default_of(TrainRunConfig, "overwrite"), help="replace a finished (or interrupted) run of this name"),
 ) -> None:
     """Train a BRIDGeR, DDIM or residual policy; write model.safetensors, config.json,
     normalizer.json, train.parquet and manifest.json under $BRIDGER_RUNS/NAME."""
