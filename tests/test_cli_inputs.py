@@ -3,25 +3,15 @@ file, no traceback, and nothing half-written; two writers of one output cannot r
 from __future__ import annotations
 
 import os
-import pickle
 import subprocess
 import sys
 import time
 
-import numpy as np
 import pytest
 
 from pipeline.store import output_lock
 from tests.cli import invoke
-from tests.test_train import MLP, SHORT, write_tiny_dataset
-
-
-def _demos(tmp_path, n=2, t=6):
-    rng = np.random.default_rng(0)
-    path = tmp_path / "door-v0_demos.pickle"
-    path.write_bytes(pickle.dumps([{"observations": rng.normal(size=(t, 39)), "actions": rng.normal(size=(t, 28)),
-                                    "rewards": rng.normal(size=t)} for _ in range(n)], protocol=3))
-    return path
+from tests.factories import MLP, SHORT, dapg_demos, write_tiny_dataset
 
 
 def _fails(result, says: str) -> None:
@@ -33,7 +23,7 @@ def _fails(result, says: str) -> None:
 @pytest.mark.parametrize("name, says", [("abc\n", "--name 'abc\\n'"), ("x" * 300, "up to 100"),
                                         ("-x", "starting with a letter or digit")])
 def test_bad_dataset_names(tmp_path, workdirs, name, says):
-    _fails(invoke("ingest", f"dapg:{_demos(tmp_path)}", "--name", name), says)
+    _fails(invoke("ingest", f"dapg:{dapg_demos(tmp_path)}", "--name", name), says)
     assert list(workdirs[0].iterdir()) == []
 
 
@@ -43,7 +33,7 @@ def test_bad_dataset_names(tmp_path, workdirs, name, says):
     (["--fps", "0"], "--fps 0.0: must be a finite number > 0"),
 ])
 def test_bad_fps(tmp_path, workdirs, args, says):
-    _fails(invoke("ingest", f"dapg:{_demos(tmp_path)}", "--name", "x", *args), says)
+    _fails(invoke("ingest", f"dapg:{dapg_demos(tmp_path)}", "--name", "x", *args), says)
 
 
 def test_negative_action_noise(workdirs, shared_data):
@@ -77,7 +67,7 @@ def test_unwritable_runs_folder_fails_before_training(workdirs, monkeypatch):
                                         (["--seeds", "0,0"], "--seeds: 0,0 repeats a value"),
                                         (["--steps", "2,2"], "--steps: 2,2 repeats a value")])
 def test_bad_evaluation_seeds_and_steps(workdirs, args, says):
-    from tests.test_evaluate import tiny_run
+    from tests.factories import tiny_run
     tiny_run(workdirs[1] / "tiny")
     _fails(invoke("evaluate", "tiny", "--episodes", "1", "--envs", "1", *args), says)
 
@@ -140,13 +130,13 @@ def test_a_full_disk_is_a_clean_error(tmp_path, workdirs, monkeypatch):
         (folder / "episodes.mcap").write_bytes(b"partial")
         raise OSError(errno.ENOSPC, "No space left on device", str(folder / "steps.parquet"))
     monkeypatch.setattr(ingest, "write_dataset", full)
-    _fails(invoke("ingest", f"dapg:{_demos(tmp_path)}", "--name", "x"), "steps.parquet: No space left on device")
+    _fails(invoke("ingest", f"dapg:{dapg_demos(tmp_path)}", "--name", "x"), "steps.parquet: No space left on device")
     assert [p.name for p in workdirs[0].iterdir() if not p.name.endswith(".lock")] == []
 
 
 @pytest.mark.slow
 def test_sigterm_during_evaluate_leaves_no_temporary_folder(workdirs):
-    from tests.test_evaluate import tiny_run
+    from tests.factories import tiny_run
     tiny_run(workdirs[1] / "tiny")
     env = {**os.environ, "BRIDGER_RUNS": str(workdirs[1]), "BRIDGER_DATASETS": str(workdirs[0])}
     bridger = os.path.join(os.path.dirname(sys.executable), "bridger")

@@ -57,7 +57,7 @@ def test_headless_view_prints_desktop_and_web_viewer_commands(tmp_path, monkeypa
     from typer.testing import CliRunner
 
     from cli.app import load_commands
-    from tests.test_hostile_outputs import tiny_rrd
+    from tests.factories import tiny_rrd
     rrd = tiny_rrd(tmp_path / "x.rrd")      # view checks that it is a readable recording
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)

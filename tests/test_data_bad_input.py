@@ -6,15 +6,9 @@ import pickle
 import h5py
 import numpy as np
 import pytest
+
 from tests.cli import invoke
-
-try:
-    from tests.test_data_sources import make_episodes, write_d4rl, write_minari
-except ImportError:  # tests/ run as a plain folder (no __init__.py)
-    from test_data_sources import make_episodes, write_d4rl, write_minari
-
-
-
+from tests.factories import make_episodes, write_d4rl, write_minari
 
 run = invoke  # the CLI with a wide terminal, so rich does not wrap paths
 

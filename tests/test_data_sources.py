@@ -10,61 +10,11 @@ import pytest
 from gymnasium.envs.registration import EnvSpec
 
 from tests.cli import invoke
+from tests.factories import ACT, OBS, box_space, make_episodes, write_d4rl, write_minari
 from pipeline.data.dataset import load_meta, load_steps
 from pipeline.data.mcap_io import read_mcap
 from pipeline.data.readers import read_d4rl, read_minari, split_at_ends
 
-OBS, ACT = 5, 3
-
-
-
-
-
-def _box(shape, dtype="float64"):
-    n = int(np.prod(shape))
-    return {"type": "Box", "dtype": dtype, "shape": list(shape), "low": [-10.0] * n, "high": [10.0] * n}
-
-
-def make_episodes(lengths, seed=0):
-    rng = np.random.default_rng(seed)
-    return [{"obs": rng.normal(size=(n + 1, OBS)), "act": rng.uniform(-1, 1, (n, ACT)).astype(np.float32),
-             "rew": rng.normal(size=n), "term": np.r_[np.zeros(n - 1, bool), [i % 2 == 0]],
-             "succ": rng.random(n + 1) > 0.5} for i, n in enumerate(lengths)]
-
-
-def write_minari(root: Path, dataset_id: str, episodes, dict_obs: bool = False, extra_meta: dict | None = None) -> Path:
-    """Minari 0.5's HDF5 layout: ROOT/ID/data/{metadata.json, main_data.hdf5}, one group a
-    episode with N+1 observations, N actions/rewards/terminations/truncations, infos."""
-    data = root / dataset_id / "data"
-    data.mkdir(parents=True)
-    obs_space = {"type": "Dict", "subspaces": {"achieved_goal": _box((2,)), "observation": _box((OBS,))}} \
-        if dict_obs else _box((OBS,))
-    total = sum(len(e["act"]) for e in episodes)
-    (data / "metadata.json").write_text(json.dumps({
-        "dataset_id": dataset_id, "total_episodes": len(episodes), "total_steps": total,
-        "data_format": "hdf5", "jpeg_encoding": False, "minari_version": "0.5.4",
-        "observation_space": json.dumps(obs_space),
-        "action_space": json.dumps(_box((ACT,), "float32")),
-        "env_spec": EnvSpec("TinyToy-v0", max_episode_steps=200,
-                            entry_point="tiny.toy:TinyToyEnv").to_json(),
-        **(extra_meta or {}),
-    }))
-    with h5py.File(data / "main_data.hdf5", "w", track_order=True) as f:
-        for i, e in enumerate(episodes):
-            g = f.create_group(f"episode_{i}")
-            g.attrs.update({"id": i, "total_steps": len(e["act"]), "seed": 100 + i})
-            if dict_obs:
-                o = g.create_group("observations")
-                o.create_dataset("observation", data=e["obs"])
-                o.create_dataset("achieved_goal", data=e["obs"][:, :2])
-            else:
-                g.create_dataset("observations", data=e["obs"])
-            g.create_dataset("actions", data=e["act"])
-            g.create_dataset("rewards", data=e["rew"])
-            g.create_dataset("terminations", data=e["term"])
-            g.create_dataset("truncations", data=~e["term"] & (np.arange(len(e["act"])) == len(e["act"]) - 1))
-            g.create_group("infos").create_dataset("success", data=e["succ"])
-    return data
 
 
 def check_against(steps, episodes):
@@ -175,14 +125,6 @@ def test_minari_readers_agree_by_path(tmp_path, use_package):
         np.testing.assert_array_equal(got.episodes[1].success, episodes[1]["succ"][1:])
 
 
-def write_d4rl(path: Path, obs, act, rew, terminals, timeouts, **extra):
-    with h5py.File(path, "w") as f:
-        for k, v in dict(observations=obs, actions=act, rewards=rew, terminals=terminals,
-                         timeouts=timeouts, **extra).items():
-            f.create_dataset(k, data=v)
-    return path
-
-
 def test_d4rl_round_trip(tmp_path, workdirs):
     rng = np.random.default_rng(1)
     n = 30
@@ -220,7 +162,7 @@ def test_view_finds_a_runs_recording_or_says_there_is_none(workdirs, monkeypatch
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     _, runs = workdirs
     (runs / "myrun" / "eval").mkdir(parents=True)
-    from tests.test_hostile_outputs import tiny_rrd
+    from tests.factories import tiny_rrd
     tiny_rrd(runs / "myrun" / "eval" / "rollouts.rrd")      # view checks that it is a readable recording
     res = invoke("view", "myrun")
     assert res.exit_code == 0 and "eval/rollouts.rrd" in res.output, res.output
@@ -238,14 +180,14 @@ def write_kitchen_mixed(root: Path, lengths=(6, 4)) -> Path:
     group of per-task arrays; 9-d float32 actions; FrankaKitchen-v1's env spec."""
     data = root / "D4RL" / "kitchen" / "mixed-v2" / "data"
     data.mkdir(parents=True)
-    goal_space = {"type": "Dict", "subspaces": {k: _box((n,)) for k, n in KITCHEN_GOALS.items()}}
+    goal_space = {"type": "Dict", "subspaces": {k: box_space((n,)) for k, n in KITCHEN_GOALS.items()}}
     obs_space = {"type": "Dict", "subspaces": {"achieved_goal": goal_space, "desired_goal": goal_space,
-                                               "observation": _box((59,))}}
+                                               "observation": box_space((59,))}}
     (data / "metadata.json").write_text(json.dumps({
         "dataset_id": "D4RL/kitchen/mixed-v2", "total_episodes": len(lengths), "total_steps": sum(lengths),
         "data_format": "hdf5", "minari_version": "0.5.4", "algorithm_name": "Human",
         "author": ["Abhishek Gupta", "Vikash Kumar", "Corey Lynch", "Sergey Levine", "Karol Hausman"],
-        "observation_space": json.dumps(obs_space), "action_space": json.dumps(_box((9,), "float32")),
+        "observation_space": json.dumps(obs_space), "action_space": json.dumps(box_space((9,), "float32")),
         "env_spec": EnvSpec("FrankaKitchen-v1", max_episode_steps=450, entry_point="gymnasium_robotics:KitchenEnv",
                             kwargs={"tasks_to_complete": list(KITCHEN_GOALS)}).to_json(),
     }))
@@ -305,7 +247,7 @@ def test_kitchen_mixed_minari_layout_ingests_as_the_kitchen_task(tmp_path, workd
 
 def _toy_with_positions(root: Path, name: str, obs_names: list[str]) -> Path:
     from pipeline.data.dataset import build_meta, write_dataset
-    from tests.test_lerobot import toy_steps
+    from tests.factories import toy_steps
 
     steps = toy_steps()
     steps.observation = np.concatenate([steps.observation, steps.observation[:, :len(obs_names) - OBS]], axis=1) \

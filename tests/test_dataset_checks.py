@@ -12,7 +12,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from tests.cli import invoke
-from tests.test_train import MLP, SHORT, write_tiny_dataset
+from tests.factories import MLP, SHORT, write_tiny_dataset
 
 
 def _rewrite(folder, fn):

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import pytest
 
-from tests.test_train import write_tiny_dataset
+from tests.factories import write_tiny_dataset
 from tests.viewcheck import blueprint_views, matched, query_of, recording
 
 pytest.importorskip("rerun")

@@ -1,7 +1,6 @@
 """Evaluation: receding-horizon rollouts, `bridger evaluate` / `bridger report`, rollouts.rrd."""
 from __future__ import annotations
 
-import copy
 import json
 import subprocess
 from pathlib import Path
@@ -11,47 +10,23 @@ import polars as pl
 import pytest
 import torch
 
-from pipeline.bridge.policy import Policy, PolicyConfig
-from pipeline.checkpoint import save_run
 from pipeline.data.normalize import MinMax, Normalizer
 from pipeline.envs.registry import get_task
-from pipeline.nets import build_net
 from pipeline.data.windows import WindowSpec
 from pipeline.rollout import RolloutHook, episode_key, roughness, rollout, source_chunk_fn
 from stages import evaluate as evaluate_stage
 from tests.cli import invoke
+from tests.factories import DOOR_ACT as ACT, DOOR_OBS as OBS, fake_eval, fake_normalizer, tiny_run
 from pipeline.evaluation import COLUMNS
 from stages.evaluate import EvalConfig
 
 RERUN = Path(__file__).resolve().parent.parent / ".venv" / "bin" / "rerun"
-OBS, ACT = 39, 28  # adroit-door
 
 
 def said(result, text: str) -> bool:
     """`text` appears in the output, ignoring rich's box drawing and line wrapping."""
     flat = " ".join(result.output.replace("│", " ").split())
     return " ".join(text.split()) in flat
-
-
-def fake_normalizer(obs_dim=OBS, action_dim=ACT) -> Normalizer:
-    return Normalizer(MinMax(-2 * np.ones(obs_dim), 2 * np.ones(obs_dim)),
-                      MinMax(-np.ones(action_dim), np.ones(action_dim)))
-
-
-def tiny_run(folder: Path, method="bridger", sampler="ode", obs_dim=OBS, action_dim=ACT, task="adroit-door",
-             window=(2, 8, 4), dataset=None) -> Path:
-    """A tiny untrained MLP policy saved as a run (it need not be good)."""
-    torch.manual_seed(0)
-    pcfg = PolicyConfig(method=method, sampler=sampler)
-    net = build_net("mlp", action_dim=action_dim, horizon=window[1], cond_dim=window[0] * obs_dim, hidden=32,
-                    depth=1, time_embed_dim=16, heads=pcfg.heads)
-    folder.mkdir(parents=True)
-    config = {"window": dict(zip(("obs_horizon", "pred_horizon", "action_horizon"), window)), "task": task,
-              "source": "gaussian", "obs_dim": obs_dim, "action_dim": action_dim}
-    if dataset:
-        config["dataset"] = dataset
-    save_run(folder, Policy(pcfg, net), copy.deepcopy(net), fake_normalizer(obs_dim, action_dim), config)
-    return folder
 
 
 # --- the rollout loop ------------------------------------------------------------------------
@@ -332,34 +307,16 @@ def test_batched_evaluation_equals_unbatched(workdirs):
 
 # --- report ----------------------------------------------------------------------------------
 
-def _fake_eval(root: Path, name: str, method: str, source: str, interpolant: str, steps, rates,
-               data_kind="human", task="adroit-door") -> Path:
-    """An evaluation folder with per-seed success rates rates[k][seed] over 10 episodes."""
-    rows = []
-    for k, per_seed in zip(steps, rates):
-        for seed, rate in enumerate(per_seed):
-            for e in range(10):
-                rows.append({"task": task, "method": method, "source": source, "interpolant": interpolant,
-                             "steps": k, "seed": seed, "episode": e, "success": e < round(rate * 10),
-                             "subtasks": int(e < round(rate * 10)), "return": 1.0, "length": 200,
-                             "roughness": 0.1, "time_per_chunk_ms": 1.0})
-    folder = root / name
-    folder.mkdir(parents=True)
-    pl.DataFrame(rows).write_parquet(folder / "episodes.parquet")
-    (folder / "summary.json").write_text(json.dumps({"data_kind": data_kind, "metric": "success"}))
-    return folder
-
-
 def test_report_builds_the_table_and_plot(workdirs):
     runs = workdirs[1]
     evals = [
-        _fake_eval(runs, "b-cvae", "bridger", "cvae:door-cvae", "power3", (5, 10), [(0.5, 0.7, 0.6), (0.4, 0.4, 0.4)]),
-        _fake_eval(runs, "b-gauss", "bridger", "gaussian", "power3", (5, 10), [(0.1, 0.1, 0.1), (0.2, 0.2, 0.2)]),
-        _fake_eval(runs, "r-cvae", "residual", "cvae:door-cvae", "", (5, 10), [(0.0, 0.1, 0.0), (0.0, 0.1, 0.0)]),
-        _fake_eval(runs, "ddim", "ddim", "gaussian", "", (5, 10), [(0.0, 0.0, 0.1), (0.3, 0.3, 0.3)]),
-        _fake_eval(runs, "eval-cvae", "source", "cvae:door-cvae", "", (0,), [(0.2, 0.2, 0.2)], data_kind=None),
-        _fake_eval(runs, "eval-gaussian", "source", "gaussian", "", (0,), [(0.0, 0.0, 0.0)], data_kind=None),
-        _fake_eval(runs, "hammer", "bridger", "gaussian", "power3", (5,), [(0.3, 0.3, 0.3)], task="adroit-hammer"),
+        fake_eval(runs, "b-cvae", "bridger", "cvae:door-cvae", "power3", (5, 10), [(0.5, 0.7, 0.6), (0.4, 0.4, 0.4)]),
+        fake_eval(runs, "b-gauss", "bridger", "gaussian", "power3", (5, 10), [(0.1, 0.1, 0.1), (0.2, 0.2, 0.2)]),
+        fake_eval(runs, "r-cvae", "residual", "cvae:door-cvae", "", (5, 10), [(0.0, 0.1, 0.0), (0.0, 0.1, 0.0)]),
+        fake_eval(runs, "ddim", "ddim", "gaussian", "", (5, 10), [(0.0, 0.0, 0.1), (0.3, 0.3, 0.3)]),
+        fake_eval(runs, "eval-cvae", "source", "cvae:door-cvae", "", (0,), [(0.2, 0.2, 0.2)], data_kind=None),
+        fake_eval(runs, "eval-gaussian", "source", "gaussian", "", (0,), [(0.0, 0.0, 0.0)], data_kind=None),
+        fake_eval(runs, "hammer", "bridger", "gaussian", "power3", (5,), [(0.3, 0.3, 0.3)], task="adroit-hammer"),
     ]
     result = invoke("report", *[e.name for e in evals], "--out", runs / "report")
     assert result.exit_code == 0, result.output

@@ -19,13 +19,7 @@ from pipeline.data.dataset import build_meta, load_meta, write_dataset
 from pipeline.data.extras import image_array
 from pipeline.envs.camera import encode_jpeg
 from tests.cli import invoke
-
-try:
-    from tests.test_data_sources import make_episodes, write_d4rl, write_minari
-    from tests.test_lerobot import OBS, make_dataset, toy_steps
-except ImportError:  # tests/ run as a plain folder (no __init__.py)
-    from test_data_sources import make_episodes, write_d4rl, write_minari
-    from test_lerobot import OBS, make_dataset, toy_steps
+from tests.factories import OBS, make_dataset, make_episodes, toy_steps, write_d4rl, write_minari
 
 DATA_FILE = "data/chunk-000/file-000.parquet"
 

@@ -12,7 +12,7 @@ import pytest
 
 from pipeline.store import output_lock
 from tests.cli import invoke
-from tests.test_train import MLP, SHORT, write_tiny_dataset
+from tests.factories import MLP, SHORT, dapg_demos, fake_eval, tiny_rrd, write_tiny_dataset
 
 TRAIN = [*MLP, *SHORT, "--steps", "2", "--batch-size", "8"]
 
@@ -43,8 +43,7 @@ def _user_folder(root: Path) -> Path:
 
 
 def _fake_eval(runs: Path, name: str = "ev") -> Path:
-    from tests.test_evaluate import _fake_eval as fake
-    return fake(runs, name, "bridger", "gaussian", "power3", (5,), [(0.5, 0.5, 0.5)])
+    return fake_eval(runs, name, "bridger", "gaussian", "power3", (5,), [(0.5, 0.5, 0.5)])
 
 
 # ---- 1. only an earlier output of the same kind may be replaced --------------------------------
@@ -76,7 +75,7 @@ def test_report_replaces_an_earlier_report_only_when_asked(workdirs):
 
 
 def test_evaluate_overwrite_refuses_a_dataset(workdirs):
-    from tests.test_evaluate import tiny_run
+    from tests.factories import tiny_run
     ds, runs = workdirs
     tiny_run(runs / "tiny")
     data = write_tiny_dataset(ds)
@@ -255,17 +254,6 @@ def _headless(monkeypatch):
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
 
 
-def tiny_rrd(path: Path) -> Path:
-    """A real (small) Rerun recording."""
-    import rerun as rr
-    rec = rr.RecordingStream("bridger-test")
-    rec.save(str(path))
-    rec.log("note", rr.TextLog("hello"))
-    rec.flush()
-    rec.disconnect()
-    return path
-
-
 def test_view_of_a_dataset_without_its_mcap(workdirs, monkeypatch):
     _headless(monkeypatch)
     folder = write_tiny_dataset(workdirs[0])
@@ -326,11 +314,10 @@ def test_two_datasets_of_one_name_get_their_own_recordings(workdirs, tmp_path, m
 # ---- 6. symbolic links: never followed into a write, never left behind ------------------------------
 
 def test_a_name_that_is_a_dangling_symlink(workdirs, tmp_path):
-    from tests.test_cli_inputs import _demos
     ds = workdirs[0]
     (ds / "x").symlink_to(tmp_path / "nowhere")
     for flag in ([], ["--overwrite"]):
-        _fails(invoke("ingest", f"dapg:{_demos(tmp_path)}", "--name", "x", *flag), str(ds / "x"),
+        _fails(invoke("ingest", f"dapg:{dapg_demos(tmp_path)}", "--name", "x", *flag), str(ds / "x"),
                "broken symbolic link")
         assert sorted(p.name for p in ds.iterdir()) == ["x"] and os.readlink(ds / "x") == str(tmp_path / "nowhere")
 
@@ -338,12 +325,11 @@ def test_a_name_that_is_a_dangling_symlink(workdirs, tmp_path):
 def test_overwrite_of_a_symlinked_dataset_leaves_no_link_behind(workdirs, tmp_path):
     """--overwrite replaces the link by the new dataset; the folder it pointed to is not
     touched, and no .NAME.old-* link is left."""
-    from tests.test_cli_inputs import _demos
     ds = workdirs[0]
     elsewhere = write_tiny_dataset(tmp_path / "elsewhere", "real")
     before = snapshot(elsewhere)
     (ds / "link").symlink_to(elsewhere)
-    ok = invoke("ingest", f"dapg:{_demos(tmp_path)}", "--name", "link", "--overwrite")
+    ok = invoke("ingest", f"dapg:{dapg_demos(tmp_path)}", "--name", "link", "--overwrite")
     assert ok.exit_code == 0, ok.output
     assert sorted(p.name for p in ds.iterdir()) == ["link"]
     assert not (ds / "link").is_symlink() and (ds / "link" / "meta.json").is_file()

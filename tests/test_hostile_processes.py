@@ -83,7 +83,7 @@ def test_manifest_is_not_current_once_an_output_is_gone_or_changed(tmp_path):
 def test_a_run_whose_weights_were_deleted_is_not_current(workdirs):
     from stages import train as train_stage
     from tests.cli import invoke
-    from tests.test_train import write_tiny_dataset
+    from tests.factories import write_tiny_dataset
 
     ds, runs = workdirs
     write_tiny_dataset(ds)
@@ -100,7 +100,7 @@ def test_an_evaluation_whose_episodes_were_deleted_is_not_skipped(workdirs):
     """Not "current, skipped": without --overwrite the damaged folder is refused (exit 2,
     named, left as it is); with it the evaluation is redone."""
     from tests.cli import invoke
-    from tests.test_evaluate import tiny_run
+    from tests.factories import tiny_run
 
     tiny_run(workdirs[1] / "tiny")
     args = ("evaluate", "tiny", "--steps", "1", "--episodes", 1, "--seeds", "0", "--envs", 1, "--out", "e")
@@ -126,9 +126,9 @@ def test_ingest_fps_whose_log_times_do_not_fit(tmp_path, workdirs, fps):
     """MCAP log times are r / fps in uint64 nanoseconds: a tiny fps overflows them, a huge one
     makes every step's time the same."""
     from tests.cli import invoke
-    from tests.test_cli_inputs import _demos
+    from tests.factories import dapg_demos
 
-    _fails(invoke("ingest", f"dapg:{_demos(tmp_path)}", "--name", "x", "--fps", fps), "--fps")
+    _fails(invoke("ingest", f"dapg:{dapg_demos(tmp_path)}", "--name", "x", "--fps", fps), "--fps")
     assert list(workdirs[0].iterdir()) == []
 
 
@@ -141,7 +141,7 @@ def test_ingest_fps_whose_log_times_do_not_fit(tmp_path, workdirs, fps):
 ])
 def test_train_numbers_out_of_range(workdirs, args, says):
     from tests.cli import invoke
-    from tests.test_train import MLP, SHORT, write_tiny_dataset
+    from tests.factories import MLP, SHORT, write_tiny_dataset
 
     write_tiny_dataset(workdirs[0])
     _fails(invoke("train", "tiny", *MLP, *SHORT, "--steps", "2", "--batch-size", "8", "--out", "r", *args), says)
@@ -150,7 +150,7 @@ def test_train_numbers_out_of_range(workdirs, args, says):
 
 def test_train_largest_seed_is_accepted(workdirs):
     from tests.cli import invoke
-    from tests.test_train import MLP, SHORT, write_tiny_dataset
+    from tests.factories import MLP, SHORT, write_tiny_dataset
 
     write_tiny_dataset(workdirs[0])
     res = invoke("train", "tiny", *MLP, *SHORT, "--steps", "2", "--batch-size", "8", "--out", "r",
@@ -162,7 +162,7 @@ def test_train_largest_seed_is_accepted(workdirs):
 def test_evaluate_seeds_whose_episode_keys_overflow(workdirs, seeds):
     """Episode keys are seed * 10000 + episode, int64 in episodes.parquet and the generators."""
     from tests.cli import invoke
-    from tests.test_evaluate import tiny_run
+    from tests.factories import tiny_run
 
     tiny_run(workdirs[1] / "tiny")
     _fails(invoke("evaluate", "tiny", "--steps", "1", "--episodes", 1, "--seeds", seeds, "--out", "e"), "--seeds")
@@ -175,7 +175,7 @@ def test_evaluate_run_config_of_the_wrong_types(workdirs, key, value):
     import json
 
     from tests.cli import invoke
-    from tests.test_evaluate import tiny_run
+    from tests.factories import tiny_run
 
     run = tiny_run(workdirs[1] / "tiny")
     conf = json.loads((run / "config.json").read_text())
@@ -315,7 +315,7 @@ def test_kill_9_of_evaluate_leaves_no_env_worker_alive(tmp_path):
     import os
     import subprocess
 
-    from tests.test_evaluate import tiny_run
+    from tests.factories import tiny_run
 
     runs = tmp_path / "runs"
     tiny_run(runs / "tiny")
@@ -348,7 +348,7 @@ def test_kill_9_of_a_job_runner_leaves_no_worker_alive_nested_ones_too(tmp_path)
 ])
 def test_fit_source_numbers_out_of_range(workdirs, args, says):
     from tests.cli import invoke
-    from tests.test_train import write_tiny_dataset
+    from tests.factories import write_tiny_dataset
 
     write_tiny_dataset(workdirs[0])
     _fails(invoke("fit-source", "tiny", "--steps", "2", "--batch-size", "8", "--hidden", "32", "--latent-dim", "4",
@@ -392,7 +392,7 @@ def test_demo_train_seed_out_of_range(workdirs):
                                         (["--steps", str(2 ** 70)], "--steps")])
 def test_evaluate_numbers_out_of_range(workdirs, args, says):
     from tests.cli import invoke
-    from tests.test_evaluate import tiny_run
+    from tests.factories import tiny_run
 
     tiny_run(workdirs[1] / "tiny")
     _fails(invoke("evaluate", "tiny", "--steps", "1", "--episodes", 1, "--seeds", "0", "--out", "e", *args), says)
@@ -403,7 +403,7 @@ def test_options_that_need_more_memory_than_there_is_are_one_line(workdirs):
     """A network too large to allocate (torch's CPU allocator refuses it at once) is exit 2
     with one line naming the cause, no traceback and no run folder."""
     from tests.cli import invoke
-    from tests.test_train import write_tiny_dataset
+    from tests.factories import write_tiny_dataset
 
     write_tiny_dataset(workdirs[0])
     res = invoke("train", "tiny", "--net", "mlp", "--hidden", 3_000_000, "--depth", 1, "--steps", 1,

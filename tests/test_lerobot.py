@@ -24,40 +24,12 @@ from pipeline.data.mcap_io import read_episode_seeds
 from pipeline.data.steps import Episode, Steps
 from pipeline.envs.registry import get_task
 from tests.cli import invoke
+from tests.factories import ACT, OBS, make_dataset, toy_steps
 
-OBS, ACT = 5, 3
 # what meta.json says about the data itself (name, provenance and created differ by design)
 META_KEYS = ("format_version", "env_id", "task", "fps", "obs_dim", "action_dim", "obs_names",
              "action_names", "num_episodes", "num_steps", "episode_length", "success_labels",
              "success_rate", "stats", "cameras", "initial_state")
-
-
-def toy_steps(lengths=(6, 1, 9, 4), fps=20, seed=0) -> Steps:
-    """Episodes ending every way: terminated, cut off, both at once, and a one-step one."""
-    rng = np.random.default_rng(seed)
-    episodes = []
-    for i, n in enumerate(lengths):
-        term, trunc = np.zeros(n, bool), np.zeros(n, bool)
-        term[-1] = i % 3 != 1
-        trunc[-1] = i % 3 != 0
-        episodes.append(Episode.build(rng.normal(size=(n, OBS)) * 10, rng.uniform(-1, 1, (n, ACT)),
-                                      rng.normal(size=n), term, trunc, rng.random(n) > 0.5,
-                                      seed=[7, None, 2 ** 40, 0][i % 4]))
-    return Steps.from_episodes(episodes, fps)
-
-
-def make_dataset(root: Path, name: str, steps: Steps | None = None, fps: float = 20,
-                 names: bool = True, success: bool = True, env_id: str | None = "Toy-v0",
-                 task: str | None = None) -> Path:
-    steps = steps or toy_steps(fps=fps)
-    meta = build_meta(steps, name, fps, {"source": "test", "license": "made up for the test"},
-                      env_id=env_id, task=task,
-                      obs_names=[f"joint_{i}" for i in range(OBS)] if names else None,
-                      action_names=["x", "y", "z"] if names else None, success_labels=success)
-    folder = root / name
-    folder.mkdir()
-    write_dataset(folder, steps, meta)
-    return folder
 
 
 def same_dataset(a: Path, b: Path) -> None:

@@ -16,8 +16,7 @@ from pipeline.data.windows import WindowSpec
 from pipeline.rollout import NonFiniteAction, rollout
 from pipeline.envs.registry import get_task
 from tests.cli import invoke
-from tests.test_evaluate import fake_normalizer, tiny_run
-from tests.test_train import MLP, SHORT, write_tiny_dataset
+from tests.factories import MLP, SHORT, fake_normalizer, tiny_run, write_tiny_dataset
 
 
 def _said(result) -> str:

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from tests.cli import invoke
-from tests.test_evaluate import tiny_run
+from tests.factories import tiny_run
 from tests.viewcheck import blueprint_views, matched, recording, timelines_of
 
 pytest.importorskip("rerun")
@@ -116,7 +116,7 @@ def test_a_headless_viewer_shows_data_in_every_panel(rollout_rrd, tmp_path):
     a software Vulkan driver): every panel that is not text has data drawn in it, on env_step
     and on refinement_step (tests/viewer.py measures the coloured fraction of each panel's
     screenshot; an empty panel is all grey). `.ci/run` installs the driver."""
-    from tests.test_train import write_tiny_dataset
+    from tests.factories import write_tiny_dataset
     from tests.viewer import INK_MIN, look, why_no_viewer
 
     reason = why_no_viewer()

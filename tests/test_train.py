@@ -21,34 +21,14 @@ from safetensors.torch import load_file
 
 from pipeline.checkpoint import load_run
 from pipeline.manifest import sha256_file
-from pipeline.data.dataset import build_meta, write_dataset
-from pipeline.data.steps import Episode, Steps
 from pipeline.sources import registry as sources
 from pipeline.training import BatchOrder
 from stages import train as train_stage
 from tests.cli import invoke
+from tests.factories import MLP, SHORT, write_tiny_dataset
 
 REPO = Path(__file__).resolve().parent.parent
 BIN = Path(sys.executable).parent
-# tiny nets, one CPU thread (the machine is shared; a bitwise comparison needs one setting)
-MLP = ["--net", "mlp", "--hidden", "32", "--depth", "1", "--threads", "1"]
-SHORT = ["--obs-horizon", "2", "--pred-horizon", "8", "--action-horizon", "4"]
-
-
-def write_tiny_dataset(root: Path, name: str = "tiny", episodes: int = 4, length: int = 20) -> Path:
-    """A few short episodes, obs_dim 3, action_dim 2, written as `bridger ingest` would."""
-    rng = np.random.default_rng(0)
-    eps = []
-    for e in range(episodes):
-        t = np.linspace(0, 1, length)[:, None]
-        obs = np.concatenate([np.sin(3 * t + e), np.cos(2 * t), t], 1) + 0.01 * rng.standard_normal((length, 3))
-        act = np.concatenate([np.sin(3 * t + e + 0.1), t ** 2], 1)
-        eps.append(Episode.build(obs, act))
-    steps = Steps.from_episodes(eps, fps=10)
-    folder = root / name
-    folder.mkdir(parents=True)
-    write_dataset(folder, steps, build_meta(steps, name, 10, {"source": "test"}))
-    return folder
 
 
 @pytest.fixture()
