@@ -53,6 +53,18 @@ def _name(model, kind, i: int, fallback: str) -> str:
     return _part(mujoco.mj_id2name(model, kind, i) or fallback)
 
 
+def vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Unit per-vertex normals: the area-weighted sum of the normals of the faces around each
+    vertex (without them the viewer cannot shade a mesh, and a hand is a flat silhouette)."""
+    v = verts.astype(np.float64)
+    fn = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])   # |fn| = 2 x area
+    out = np.zeros_like(v)
+    for corner in range(3):
+        np.add.at(out, faces[:, corner], fn)
+    norm = np.linalg.norm(out, axis=1, keepdims=True)
+    return (out / np.where(norm > 0, norm, 1.0)).astype(np.float32)
+
+
 class MujocoScene:
     """The visible geometry of one MuJoCo model, grouped by body."""
 
@@ -103,8 +115,9 @@ class MujocoScene:
             mesh = int(m.geom_dataid[g])
             v0, nv = int(m.mesh_vertadr[mesh]), int(m.mesh_vertnum[mesh])
             f0, nf = int(m.mesh_faceadr[mesh]), int(m.mesh_facenum[mesh])
-            return rr.Mesh3D(vertex_positions=np.asarray(m.mesh_vert[v0:v0 + nv], np.float32),
-                             triangle_indices=np.asarray(m.mesh_face[f0:f0 + nf], np.uint32),
+            verts = np.asarray(m.mesh_vert[v0:v0 + nv], np.float32)
+            faces = np.asarray(m.mesh_face[f0:f0 + nf], np.uint32)
+            return rr.Mesh3D(vertex_positions=verts, triangle_indices=faces, vertex_normals=vertex_normals(verts, faces),
                              albedo_factor=colour)
         return None
 

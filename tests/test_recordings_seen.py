@@ -134,3 +134,17 @@ def test_a_headless_viewer_shows_data_in_every_panel(rollout_rrd, tmp_path):
     assert {name for _, name in seen} >= {"observation", "action", "reward & success"}
     empty = sorted(key for key, value in seen.items() if value < INK_MIN)
     assert not empty, f"panels drawn empty: {empty} (screenshots in {tmp_path / 'dataset'})"
+
+
+def test_vertex_normals_in_closed_form():
+    """A flat square's normals are the plane's; a regular tetrahedron's (centred, faces wound
+    outwards) point from the centre through each vertex."""
+    from pipeline.viz_scene import vertex_normals
+
+    square = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], np.float32)
+    n = vertex_normals(square, np.array([[0, 1, 2], [0, 2, 3]], np.uint32))
+    assert np.allclose(n, [[0, 0, 1]] * 4, atol=1e-7)
+    tet = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], np.float32)
+    faces = np.array([[0, 1, 2], [0, 3, 1], [0, 2, 3], [1, 3, 2]], np.uint32)
+    n = vertex_normals(tet, faces)
+    assert np.allclose(n, tet / np.sqrt(3), atol=1e-6)
