@@ -123,6 +123,10 @@ class RerunRolloutHook(RolloutHook):
         scene = self._scene(env) if env is not None else None
         if scene is not None:
             scene.log_geometry(self.rec, f"{path}/scene")
+        if obs is not None:                  # the task's names where they fit, else o0, o1, ...
+            dim = np.asarray(obs).size
+            names = self.obs_names if len(self.obs_names) == dim else [f"o{j}" for j in range(dim)]
+            self.rec.log(f"{path}/observation", rr.SeriesLines(names=names), static=True)
         self._at(0, refinement=0)
         self.rec.log(f"{path}/result", rr.TextDocument(f"episode {key}: running (the result appears at its end)"))
         self._state(key, 0, positions, env, obs)
@@ -132,13 +136,7 @@ class RerunRolloutHook(RolloutHook):
         path = self.paths[key]
         self._at(env_step, refinement=self.refined.get(key, 0))
         if obs is not None:
-            obs = np.asarray(obs, np.float64).ravel()
-            if len(self.obs_names) != obs.shape[0]:
-                self.obs_names = [f"o{j}" for j in range(obs.shape[0])]
-                self.rec.log(f"{path}/observation", rr.SeriesLines(names=self.obs_names), static=True)
-            elif env_step == 0:
-                self.rec.log(f"{path}/observation", rr.SeriesLines(names=self.obs_names), static=True)
-            self.rec.log(f"{path}/observation", rr.Scalars(obs))
+            self.rec.log(f"{path}/observation", rr.Scalars(np.asarray(obs, np.float64).ravel()))
         self._log_positions(key, positions)
         if env is not None:
             scene = self._scene(env)

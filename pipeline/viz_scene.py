@@ -84,6 +84,7 @@ class MujocoScene:
             self.body_paths[b] = name if seen[name] == 1 else f"{name}_{b}"
         self._last: dict[str, dict[int, np.ndarray]] = {}       # root -> body -> last logged pose
         self._pending: dict[str, dict[str, list]] = {}           # root -> body path -> [(times, pose)]
+        self._prims: dict = {}                                    # geom -> its Rerun archetype (or None)
 
     def _rgba(self, g: int) -> np.ndarray:
         m = self.model
@@ -129,7 +130,9 @@ class MujocoScene:
         rec.log(root, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         count = 0
         for g in self.geoms:
-            prim = self._primitive(g)
+            if g not in self._prims:            # built once a model, logged once an episode
+                self._prims[g] = self._primitive(g)
+            prim = self._prims[g]
             if prim is None:
                 continue
             body = self.body_paths[int(m.geom_bodyid[g])]
@@ -168,10 +171,6 @@ class MujocoScene:
                              indexes=[rr.TimeColumn(t, sequence=[r[0][t] for r in rows]) for t in timelines],
                              columns=rr.Transform3D.columns(translation=poses[:, :3].astype(np.float32),
                                                             quaternion=wxyz[:, [1, 2, 3, 0]].astype(np.float32)))
-
-    def forget(self, root: str) -> None:
-        self._last.pop(root, None)
-        self._pending.pop(root, None)
 
 
 def eye_of(model, points=None, direction=(0.6, -1.0, 0.55)) -> rrb.EyeControls3D:
