@@ -15,16 +15,18 @@ from __future__ import annotations
 import torch.nn as nn
 
 from .ema import EMA, ema_decay
+from .image import ImageEncoder, ImageMLPConfig, ImageMLPNet, pack_image_obs, unpack_image_obs
 from .mlp import MLPConfig, MLPNet
 from .pointnet import PointNetEncoder, PointNetMLPConfig, PointNetMLPNet
 from .unet import TemporalUnet, UnetConfig
 
 NETS = {"mlp": (MLPConfig, MLPNet), "unet": (UnetConfig, TemporalUnet),
-        "pointnet": (PointNetMLPConfig, PointNetMLPNet)}  # point-cloud cond (pointnet.py)
+        "pointnet": (PointNetMLPConfig, PointNetMLPNet),  # point-cloud cond (pointnet.py)
+        "image": (ImageMLPConfig, ImageMLPNet)}  # packed image observations (image.py)
 
 
 def build_net(kind: str, **kwargs) -> nn.Module:
-    """"mlp" | "unet" | "pointnet" and the fields of its config (MLPConfig, UnetConfig)."""
+    """"mlp" | "unet" | "pointnet" | "image" and the fields of its config (MLPConfig, UnetConfig, …)."""
     if kind not in NETS:
         raise ValueError(f"kind: expected one of {sorted(NETS)}, got {kind!r}")
     config_cls, net_cls = NETS[kind]
@@ -39,4 +41,4 @@ def count_params(net: nn.Module, trainable_only: bool = False) -> int:
     return sum(p.numel() for p in net.parameters() if p.requires_grad or not trainable_only)
 
 
-__all__ = ["EMA", "ema_decay", "MLPConfig", "MLPNet", "PointNetEncoder", "PointNetMLPConfig", "PointNetMLPNet", "UnetConfig", "TemporalUnet", "build_net", "count_params"]
+__all__ = ["EMA", "ema_decay", "ImageEncoder", "ImageMLPConfig", "ImageMLPNet", "pack_image_obs", "unpack_image_obs", "MLPConfig", "MLPNet", "PointNetEncoder", "PointNetMLPConfig", "PointNetMLPNet", "UnetConfig", "TemporalUnet", "build_net", "count_params"]
