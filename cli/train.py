@@ -107,6 +107,10 @@ def train(
                                      "`bridger evaluate --sampler` overrides it; see README)"),
     prediction: str = typer.Option(default_of(TrainRunConfig, "prediction"),
                                    help="ddim: what the network predicts: sample (x0) | epsilon | v"),
+    image: Optional[str] = typer.Option(default_of(TrainRunConfig, "image"),
+                                        help="the camera the policy sees: its frames (the dataset's frames/CAMERA.parquet, "
+                                             "`ingest --camera`) packed with the state into every observation, a CNN "
+                                             "encoder trained end to end (net image); evaluation renders it live"),
     net: str = typer.Option(default_of(TrainRunConfig, "net"), help="unet | mlp (a grasp dataset always trains the pointnet net, "
                                          "window 1/1/1; --hidden/--depth size its MLP)"),
     down_dims: str = typer.Option(comma_list(default_of(TrainRunConfig, "down_dims")), help="U-Net widths per level, comma list"),
@@ -145,7 +149,7 @@ def train(
     cfg = train_stage.TrainRunConfig(
         dataset=dataset, method=method, source=source, interpolant=interpolant, power=power,
         gamma_scale=gamma_scale, eps_scale=eps_scale, velocity=velocity, score=score, times=times, coupling=coupling, sampler=sampler,
-        prediction=prediction, net=net,
+        prediction=prediction, image=image, net=net,
         down_dims=_dims(down_dims), hidden=hidden, depth=depth, steps=steps, batch_size=batch_size,
         lr=lr, weight_decay=weight_decay, warmup_steps=warmup_steps, grad_accum=grad_accum,
         obs_horizon=obs_horizon, pred_horizon=pred_horizon, action_horizon=action_horizon,

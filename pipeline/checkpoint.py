@@ -118,7 +118,14 @@ def load_normalizer(path: Path, config: dict) -> Normalizer:
         raise CheckpointError(f"{path}: missing") from None
     except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, ValueError, AttributeError) as exc:
         raise CheckpointError(f"{path}: not a valid normaliser ({type(exc).__name__}: {exc})") from None
-    for name, mm, dim in (("obs", norm.obs, config.get("obs_dim")), ("action", norm.action, config.get("action_dim"))):
+    obs_dim = config.get("obs_dim")
+    image = config.get("image")
+    if obs_dim is not None and isinstance(image, dict):   # a policy that sees: the frame's pixels follow the state
+        try:
+            obs_dim = int(obs_dim) + 3 * int(image["height"]) * int(image["width"])
+        except (KeyError, TypeError, ValueError):
+            raise CheckpointError(f"{path}: config.json's 'image' is invalid ({image!r})") from None
+    for name, mm, dim in (("obs", norm.obs, obs_dim), ("action", norm.action, config.get("action_dim"))):
         if mm.low.ndim != 1 or mm.low.shape != mm.high.shape:
             raise CheckpointError(f"{path}: {name} low/high must be two lists of one length "
                                   f"(got shapes {mm.low.shape}, {mm.high.shape})")

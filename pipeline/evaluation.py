@@ -41,6 +41,12 @@ def run_episodes(target, steps, seeds, episodes: int, envs: int, device, rrd: Pa
     rows = []
     rec = None
     env_list = [task.make(episode_key(seeds[0], first + i)) for i in range(min(envs, episodes))]
+    image = getattr(target, "image", None)
+    if image is not None:   # observations that see: the frame packed after the state, rendered where read
+        from pipeline.envs.image_obs import ImageObservation, frames_needed  # noqa: PLC0415
+
+        needed = frames_needed(target.window.obs_horizon, target.window.action_horizon)
+        env_list = [ImageObservation(env, image, needed) for env in env_list]
     names = None
     try:
         if rrd is not None and rerun_episodes:
@@ -63,7 +69,8 @@ def run_episodes(target, steps, seeds, episodes: int, envs: int, device, rrd: Pa
                 if rec is not None and seed == seeds[0]:
                     from pipeline.viz_rollout import RerunRolloutHook  # noqa: PLC0415
                     hook = RerunRolloutHook(rec, {episode_key(seed, e): f"/eval/K{k}/seed{seed}/ep{e}"
-                                                  for e in range(rerun_episodes)}, task.action_dim, camera, names)
+                                                  for e in range(rerun_episodes)}, task.action_dim, camera, names,
+                                            state_dim=task.obs_dim if image is not None else None)
                 results = rollout(task, env_list, chunk_fn, target.normalizer, target.window, keys, hook=hook,
                                   on_episode=on_episode)
                 rows += [_row(target, k, seed, first + i, r) for i, r in enumerate(results)]

@@ -93,6 +93,7 @@ class Plan:
     partial: Path
     state: tuple[dict, dict] | None = None   # an interrupted run's (tensors, meta) to continue
     cond: str = "obs_window_flat"            # the conditioning config.json records (grasps: "pointnet")
+    image: dict | None = None                # the camera a policy sees (ImageSpec.to_dict()); None: the state
 
 
 @dataclass
@@ -242,7 +243,7 @@ def _write_run(plan: Plan, policy: Policy, trainer: Trainer, history: list[dict]
         "window": asdict(plan.spec), "obs_dim": meta["obs_dim"], "action_dim": meta["action_dim"],
         "task": meta.get("task"), "env_id": meta.get("env_id"), "dataset": folder.name,
         "dataset_path": str(folder.resolve()), "source": plan.source_ref, "coupling": plan.cfg.coupling,
-        "cond": plan.cond,
+        "cond": plan.cond, **({"image": plan.image} if plan.image else {}),
         "train": plan.train_cfg.to_dict(), "ema": trainer.ema.schedule if trainer.ema else None,
         "run": plan.identity,
     }

@@ -79,10 +79,14 @@ class RerunRolloutHook(RolloutHook):
     """
 
     def __init__(self, rec: rr.RecordingStream, episodes: dict[int, str], action_dim: int,
-                 camera: tuple | None = None, names: tuple[Sequence[str], Sequence[str]] | None = None):
+                 camera: tuple | None = None, names: tuple[Sequence[str], Sequence[str]] | None = None,
+                 state_dim: int | None = None):
         """`camera`: (CameraSpec, every N env steps), or None for no frames. `names`:
-        (observation names, action names) for the series (default o0.., a0..)."""
+        (observation names, action names) for the series (default o0.., a0..). `state_dim`:
+        log only the observation's first N values (an observation that sees packs the camera
+        frame after the state: pipeline/envs/image_obs.py; the frame is the camera panel's)."""
         self.rec, self.paths = rec, dict(episodes)
+        self.state_dim = state_dim
         self.camera, self.camera_every = camera if camera is not None else (None, 0)
         self.palm_path: dict[int, list[np.ndarray]] = {}
         self.refined: dict[int, int] = {}          # intermediates logged so far, per episode
@@ -123,6 +127,8 @@ class RerunRolloutHook(RolloutHook):
         scene = self._scene(env) if env is not None else None
         if scene is not None:
             scene.log_geometry(self.rec, f"{path}/scene")
+        if obs is not None and self.state_dim is not None:
+            obs = np.asarray(obs).ravel()[:self.state_dim]
         if obs is not None:                  # the task's names where they fit, else o0, o1, ...
             dim = np.asarray(obs).size
             names = self.obs_names if len(self.obs_names) == dim else [f"o{j}" for j in range(dim)]
@@ -136,7 +142,8 @@ class RerunRolloutHook(RolloutHook):
         path = self.paths[key]
         self._at(env_step, refinement=self.refined.get(key, 0))
         if obs is not None:
-            self.rec.log(f"{path}/observation", rr.Scalars(np.asarray(obs, np.float64).ravel()))
+            obs = np.asarray(obs, np.float64).ravel()
+            self.rec.log(f"{path}/observation", rr.Scalars(obs[:self.state_dim] if self.state_dim else obs))
         self._log_positions(key, positions)
         if env is not None:
             scene = self._scene(env)

@@ -48,6 +48,8 @@ class TrainRunConfig:
     times: str = defaults.TIMES                   # bridger: training times, uniform | beta
     coupling: str = "independent"                 # bridger: training pairs, independent | ot | posterior
     prediction: str = defaults.PREDICTION         # ddim: epsilon | sample | v
+    image: str | None = None                      # the camera the policy sees (the dataset's frames/CAMERA.parquet;
+    #                                               net "image"); None: the state alone
     net: str = "unet"
     down_dims: tuple[int, ...] = (256, 512, 1024)
     hidden: int = 256
@@ -82,6 +84,8 @@ class TrainRunConfig:
         unused = ("hidden", "depth") if self.net == "unet" else ("down_dims",)
         if d["coupling"] == "independent":
             d.pop("coupling")       # as every run trained before couplings existed: still current
+        if d["image"] is None:
+            d.pop("image")          # likewise for every run that sees the state alone
         return {**d, **dict.fromkeys(unused)}
 
 

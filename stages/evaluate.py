@@ -70,6 +70,8 @@ class Target:
     data_kind: str | None = None                  # "human" | "rollout" | ... of the training data
     dataset: str | None = None
     coupling: str = ""                            # a BRIDGeR run's training pairs (independent | ot | posterior)
+    image: object = None                          # ImageSpec: the camera frame packed into each observation
+    #                                               (pipeline/envs/image_obs.py); None: the state alone
 
 
 # --- resolving the target ------------------------------------------------------------------
@@ -129,7 +131,10 @@ def resolve(cfg: EvalConfig, device: torch.device) -> Target:
         raise StageError(f"{cfg.target!r}: neither a run folder (in {runs_dir()} or as a path) nor a source "
                          f"(kinds: {', '.join(sorted(SOURCE_KINDS))})")
     task = _task(cfg.task)
-    window = resolve_window(task.name, (cfg.obs_horizon, cfg.pred_horizon, cfg.action_horizon))
+    given = (cfg.obs_horizon, cfg.pred_horizon, cfg.action_horizon)
+    if source_kind(cfg.target) == "scripted":   # a closed-loop expert steps once a call: 1 / 1 / 1 unless told
+        given = tuple(1 if g is None else g for g in given)
+    window = resolve_window(task.name, given)
     meta, inputs, dataset = None, {}, None
     if cfg.dataset:
         ds = find_dataset(cfg.dataset)
@@ -149,9 +154,18 @@ def resolve(cfg: EvalConfig, device: torch.device) -> Target:
     ctx = SourceContext(task.name, task.obs_dim, task.action_dim, window.obs_horizon, window.pred_horizon,
                         normalizer, runs_dir())
     source = GaussianSource(ctx) if cfg.target == "gaussian" else _make_source(cfg.target, ctx)
+    image = None
+    if getattr(source, "sees", None) is not None:   # a source that reads a camera frame (the wiping expert)
+        from pipeline.envs.image_obs import ImageSpec, image_normalizer  # noqa: PLC0415
+
+        image = ImageSpec(*source.sees)
+        normalizer = image_normalizer(normalizer, image)
+        if not cfg.dataset:   # identity: the source is given raw pixels (0..255)
+            normalizer.obs = MinMax(np.full(task.obs_dim + image.pixels, -1.0), np.ones(task.obs_dim + image.pixels))
+        source = _make_source(cfg.target, replace(ctx, normalizer=normalizer))   # made again with it
     inputs.update(source_inputs(cfg.target, source))   # its code, and a cvae:RUN's or dapg:PATH's weights
     return Target("source", task, SOURCE_METHOD, cfg.target, "", window, normalizer, (0,), source=source,
-                  inputs=inputs, data_kind=data_kind(meta), dataset=dataset)
+                  inputs=inputs, data_kind=data_kind(meta), dataset=dataset, image=image)
 
 
 def _resolve_run(cfg: EvalConfig, folder: Path, device: torch.device) -> Target:
@@ -202,8 +216,14 @@ def _resolve_run(cfg: EvalConfig, folder: Path, device: torch.device) -> Target:
     meta = _read_meta(trained) if trained is not None else None
     inputs = RunFolder(folder).files
     inputs.update(source_inputs(ref, source))           # the source's code and weights: a0 comes from it
+    from pipeline.envs.image_obs import ImageSpec  # noqa: PLC0415
+
+    try:
+        image = ImageSpec.from_dict(conf.get("image"))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise StageError(f"{folder / 'config.json'}: 'image' is invalid ({exc})") from None
     return Target("run", task, method, ref, policy.cfg.interpolant_label, window, loaded.normalizer,
-                  cfg.steps, run_dir=folder, policy=policy, source=source, inputs=inputs,
+                  cfg.steps, run_dir=folder, policy=policy, source=source, inputs=inputs, image=image,
                   data_kind=conf.get("data_kind") or data_kind(meta), dataset=conf.get("dataset"),
                   coupling=(conf.get("coupling") or "independent") if policy.cfg.method_obj.interpolates else "")
 
@@ -344,6 +364,11 @@ def _run(cfg: EvalConfig, device: torch.device, progress, t_start: float) -> Pat
             "device": str(device), "by_steps": summarize(df, metric),
             **({"note": "a bare source: evaluated with no refinement, K = 0"} if target.kind == "source" else {}),
         }
+        if task.subtask_names:   # the fraction of the sub-tasks done (wipe: the cleaned fraction of the mark)
+            for k, v in summary["by_steps"].items():
+                v["subtasks_fraction_mean"] = v["subtasks_mean"] / len(task.subtask_names)
+                if task.fraction_name:
+                    v[f"{task.fraction_name}_mean"] = v["subtasks_fraction_mean"]
         write_json(EvalFolder(tmp).summary, summary)
         figures = {f"success_K{k}": v["success_mean"] for k, v in summary["by_steps"].items()}
         write_json(EvalFolder(tmp).manifest, make_manifest("evaluate", resolved, inputs=target.inputs,

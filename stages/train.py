@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import shutil
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import torch
@@ -43,7 +43,8 @@ from stages.configs import RUNTIME_FIELDS, TrainRunConfig  # the config, light: 
 from stages.domains import domain_of
 from pipeline.layout import MANIFEST_FILE
 
-NETS = ("unet", "mlp", "pointnet")  # pointnet: grasp datasets (PointNet encoder + MLP)
+NETS = ("unet", "mlp", "pointnet", "image")  # pointnet: grasp datasets (PointNet encoder + MLP);
+#                                             image: --image CAMERA (CNN encoder + MLP, pipeline/nets/image.py)
 KIND = "train"   # --overwrite replaces only an earlier training run (its manifest.json's stage)
 
 
@@ -102,6 +103,10 @@ def _load_data(folder: Path, meta: dict, cfg: TrainRunConfig, spec: WindowSpec) 
     domain = domain_of(meta)
 
     def load(**kw):
+        if cfg.image is not None:   # the camera's frames packed into every observation
+            from pipeline.data.image_windows import load_image_windows  # noqa: PLC0415
+
+            return load_image_windows(folder, spec, cfg.image, **kw)[0]
         return domain.load_windows(folder, meta, spec, **kw)
 
     try:
@@ -122,7 +127,22 @@ def _net_kwargs(cfg: TrainRunConfig, meta: dict, spec: WindowSpec, heads) -> dic
                   cond_dim=spec.obs_horizon * meta["obs_dim"], heads=tuple(heads))
     if cfg.net == "unet":
         return {**common, "down_dims": tuple(cfg.down_dims)}
+    if cfg.net == "image":
+        image = _image_spec(cfg, meta)
+        return {**common, "cond_dim": spec.obs_horizon * (meta["obs_dim"] + image.pixels),
+                "state_dim": meta["obs_dim"], "obs_horizon": spec.obs_horizon, "image_height": image.height,
+                "image_width": image.width, "hidden": cfg.hidden, "depth": cfg.depth}
     return {**common, "hidden": cfg.hidden, "depth": cfg.depth}
+
+
+def _image_spec(cfg: TrainRunConfig, meta: dict):
+    """The --image camera's ImageSpec from the dataset's meta.json (StageError where it has none)."""
+    from pipeline.data.image_windows import image_spec_of  # noqa: PLC0415
+
+    try:
+        return image_spec_of(meta, cfg.image, cfg.dataset)
+    except DataError as exc:
+        raise StageError(f"--image {cfg.image}: {exc}") from None
 
 
 def _check_net(cfg: TrainRunConfig, kwargs: dict) -> None:
@@ -149,13 +169,17 @@ def _source(cfg: TrainRunConfig, meta: dict, spec: WindowSpec, data: WindowDatas
         source = make_source(ref, ctx)
         if hasattr(source, "to"):
             source = source.to(device) or source
-        obs = torch.zeros(2, spec.obs_horizon, meta["obs_dim"], device=device)
+        obs = torch.zeros(2, spec.obs_horizon, data.obs.shape[-1], device=device)   # packed where it sees
         with torch.no_grad():
             out = source.sample(obs, torch.Generator(device=device).manual_seed(0))
     except StageError:
         raise
     except (ValueError, KeyError, TypeError, OSError, RuntimeError) as exc:
         raise StageError(f"--source {ref}: {exc}") from None
+    if cfg.image is not None and not getattr(source, "accepts_image_obs", False):
+        raise StageError(f"--source {ref} with --image {cfg.image}: this source reads the state vector only and "
+                         f"cannot take an observation that sees (the frame packed after the state); "
+                         f"gaussian and the wipe task's heuristic can")
     want = (2, spec.pred_horizon, meta["action_dim"])
     if tuple(out.shape) != want:
         raise StageError(f"--source {ref}: gives action chunks of shape {tuple(out.shape)[1:]}; "
@@ -196,13 +220,24 @@ def _prepare(cfg: TrainRunConfig) -> tuple[TrainRunConfig, Path, dict]:
     cloud in, one grasp out and PointNet-conditioned net: stages/grasp.py)."""
     folder = find_dataset(cfg.dataset)
     meta = load_meta(folder)
-    return domain_of(meta).train_config(cfg, meta), folder, meta
+    cfg = domain_of(meta).train_config(cfg, meta)
+    if cfg.image is not None:      # a policy that sees trains the image net (pipeline/nets/image.py)
+        if cfg.net not in ("image", TrainRunConfig.net):
+            raise StageError(f"--image {cfg.image} trains the image net; --net {cfg.net} cannot see")
+        cfg = replace(cfg, net="image")
+    elif cfg.net == "image":
+        raise StageError("--net image: needs --image CAMERA (the dataset's camera frames it sees)")
+    return cfg, folder, meta
 
 
 def _inputs_and_identity(cfg: TrainRunConfig, folder: Path, ref: str, source) -> tuple[dict, dict]:
     """The manifest's inputs (the dataset's table, the source's code and weights) and the run's
     identity: the config that decides the result, with the input hashes in it."""
     inputs = {"steps": folder / TABLE_FILE, **source_inputs(ref, source)}
+    if cfg.image is not None:             # the frames it sees are an input like the table
+        from pipeline.data.extras import frames_path  # noqa: PLC0415
+
+        inputs["frames"] = frames_path(folder, cfg.image)
     identity = {**cfg.identity(), "source": ref, "dataset": str(folder.resolve()),
                 "inputs": {k: sha256_file(p) for k, p in inputs.items()}}
     return inputs, identity
@@ -266,8 +301,10 @@ def _train_locked(cfg: TrainRunConfig, dist: Dist, device: torch.device, folder:
         own_group = True
     else:
         own_group = False
+    image = _image_spec(cfg, meta).to_dict() if cfg.image is not None else None
     plan = Plan(cfg, dist, device, folder, meta, pcfg, tcfg, spec, net_kwargs, data, ref, source, inputs,
-                identity, final, partial, state, cond=domain_of(meta).cond)
+                identity, final, partial, state, cond="image_window_flat" if image else domain_of(meta).cond,
+                image=image)
     try:
         return execute(plan, progress)
     finally:

@@ -101,12 +101,12 @@ def test_a_task_without_a_heuristic_or_expert_says_which_have(toy, monkeypatch):
     monkeypatch.setitem(TASKS, bare.name, bare)
     ctx = _ctx(bare)
     with pytest.raises(ValueError, match="no heuristic for task 'toy-bare'; known: adroit-door, adroit-hammer, "
-                                         "toy-reach$"):
+                                         "wipe, toy-reach$"):
         make_source("heuristic", ctx)
     with pytest.raises(ValueError, match="no scripted expert for task 'toy-bare'; known: adroit-door, kitchen, "
-                                         "toy-reach$"):
+                                         "toy-reach, wipe$"):
         make_source("scripted", ctx)
-    with pytest.raises(NoScriptedExpert, match=r"\(known: adroit-door, kitchen, toy-reach\)$"):
+    with pytest.raises(NoScriptedExpert, match=r"\(known: adroit-door, kitchen, toy-reach, wipe\)$"):
         scripted_policy("toy-bare", 0)
     assert dimension_names("toy-bare") is None           # no layout: no names (as Kitchen)
 
@@ -117,9 +117,10 @@ def test_the_real_tasks_facts():
     """What the tables outside Task said before (rollout.KEY_POSITIONS, names.NAMED_TASKS,
     heuristic.TASKS / settings.HEURISTIC_TASKS, scripted_source.EXPERTS)."""
     assert NAMED_TASKS == ("adroit-door", "adroit-hammer", "adroit-pen", "adroit-relocate")
-    assert tasks_with("heuristic") == ("adroit-door", "adroit-hammer")
-    assert tasks_with("scripted") == ("adroit-door", "kitchen")
-    assert all(t.register == "gymnasium_robotics" for t in TASKS.values())
+    assert tasks_with("heuristic") == ("adroit-door", "adroit-hammer", "wipe")
+    assert tasks_with("scripted") == ("adroit-door", "kitchen", "wipe")
+    assert {n: t.register for n, t in TASKS.items() if t.register != "gymnasium_robotics"} == \
+        {"wipe": "pipeline.envs.wipe:register"}
     palm = ("palm", "site", "S_grasp")
     assert {t.env_id.split("-v")[0]: t.key_positions for t in TASKS.values()} == {
         "AdroitHandDoor": (palm, ("handle", "site", "S_handle"), ("target", "site", "S_handle_target")),
@@ -129,6 +130,7 @@ def test_the_real_tasks_facts():
         "FrankaKitchen": (("gripper", "site", "end_effector"), ("microwave", "site", "microhandle_site"),
                           ("kettle", "site", "kettle_site"), ("light_switch", "site", "light_site"),
                           ("slide_cabinet", "site", "slide_site")),
+        "BridgerWipe": (("pad", "site", "pad_centre"),),
     }
     linked = tuple(n for n, t in TASKS.items() if t.heuristic == "pipeline.sources.heuristic:HeuristicSource")
     assert HeuristicSource.PLANS_FOR == linked        # the class plans for just the tasks that name it
@@ -142,13 +144,14 @@ def test_the_real_tasks_refusals_keep_their_text():
     ident = lambda n: MinMax(-np.ones(n), np.ones(n))   # noqa: E731
     ctx = SourceContext("adroit-pen", pen.obs_dim, pen.action_dim, 2, 16,
                         Normalizer(ident(pen.obs_dim), ident(pen.action_dim)))
-    known = "known: adroit-door, adroit-hammer"
+    known = "known: adroit-door, adroit-hammer, wipe"
     with pytest.raises(ValueError, match=f"^heuristic source: no heuristic for task 'adroit-pen'; {known}$"):
         make_source("heuristic", ctx)
-    with pytest.raises(ValueError, match=f"^heuristic source: no heuristic for task None; {known}$"):
+    with pytest.raises(ValueError, match="^heuristic source: no heuristic for task None; known: adroit-door, "
+                                         "adroit-hammer$"):   # the Adroit class's own tasks
         HeuristicSource(SourceContext(None, 39, 28, 2, 16, ctx.normalizer))
     with pytest.raises(NoScriptedExpert, match=r"^rollout:adroit-pen: --policy scripted: no scripted expert for "
-                                               r"this task \(known: adroit-door, kitchen\)$"):
+                                               r"this task \(known: adroit-door, kitchen, wipe\)$"):
         scripted_policy("adroit-pen", 0)
 
 

@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Callable
 import numpy as np
 
 from pipeline.data.steps import Episode
+from pipeline.envs.camera import JPEG_QUALITY, encode_jpeg
 from pipeline.envs.registry import Task
 
 if TYPE_CHECKING:
@@ -22,23 +23,45 @@ def rollout_episode(env, task: Task, policy: Policy, sigma: np.ndarray, rng: np.
                     seed: int, camera=None) -> Episode:
     """One episode from reset(seed) until the env terminates or truncates. With `camera`
     (a pipeline.envs.camera.Camera on this env), frame t is rendered before action t, so it
-    shows the scene of observation t."""
+    shows the scene of observation t. A policy that sees (`policy.sees`: (camera, height,
+    width), as the wiping expert) is given that camera's frame packed after the state
+    (pipeline/envs/image_obs.py; the same frame as the dataset's where the camera and size are
+    the same); what is recorded is the state alone."""
     obs, _ = env.reset(seed=seed)
     initial = initial_state(env)
     low, high = env.action_space.low, env.action_space.high
     rec = {k: [] for k in ("obs", "act", "rew", "term", "trunc", "succ")}
     frames = []
-    while True:
-        if camera is not None:
-            frames.append(camera.jpeg())
-        mean = np.asarray(policy(np.asarray(obs)[None]))[0]
-        action = np.clip(mean + sigma * rng.standard_normal(mean.shape), low, high)
-        next_obs, reward, terminated, truncated, info = env.step(action.astype(env.action_space.dtype))
-        for key, value in zip(rec, (obs, action, reward, terminated, truncated, task.success(info))):
-            rec[key].append(value)
-        obs = next_obs
-        if terminated or truncated:
-            break
+    sees = getattr(policy, "sees", None)
+    eye = None
+    if sees is not None:
+        from pipeline.envs.camera import Camera  # noqa: PLC0415
+        from pipeline.envs.image_obs import ImageSpec, jpeg_round_trip  # noqa: PLC0415
+
+        spec = ImageSpec(*sees)
+        shared = camera is not None and (camera.name, camera.height, camera.width) == tuple(sees)
+        eye = camera if shared else Camera(env, spec.camera, spec.height, spec.width)
+    try:
+        while True:
+            frame = None
+            if camera is not None:
+                frame = camera.frame()
+                frames.append(encode_jpeg(frame, camera.quality))
+            seen = np.asarray(obs)
+            if eye is not None:
+                look = frame if eye is camera else eye.frame()
+                seen = spec.pack(seen, jpeg_round_trip(look, JPEG_QUALITY))
+            mean = np.asarray(policy(seen[None]))[0]
+            action = np.clip(mean + sigma * rng.standard_normal(mean.shape), low, high)
+            next_obs, reward, terminated, truncated, info = env.step(action.astype(env.action_space.dtype))
+            for key, value in zip(rec, (obs, action, reward, terminated, truncated, task.success(info))):
+                rec[key].append(value)
+            obs = next_obs
+            if terminated or truncated:
+                break
+    finally:
+        if eye is not None and eye is not camera:
+            eye.close()
     return Episode.build(np.array(rec["obs"]), np.array(rec["act"]), np.array(rec["rew"]),
                          np.array(rec["term"]), np.array(rec["trunc"]), np.array(rec["succ"]),
                          seed=seed, where=f"rollout {task.name} seed {seed}",

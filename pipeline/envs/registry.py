@@ -87,6 +87,8 @@ class Task:
     obs_key: str | None = None          # Dict observation spaces: the key that is the state
     env_kwargs: dict = field(default_factory=dict, hash=False)  # passed to gym.make
     subtask_names: tuple[str, ...] = ()  # tasks counted by `subtasks`; () = success only
+    success_subtasks: int | None = None  # sub-tasks that make a success (None: all of them)
+    fraction_name: str | None = None    # what the fraction of sub-tasks done is called (wipe: "cleaned")
     obs_horizon: int = 2                # default window (see the module docstring)
     pred_horizon: int = 16
     action_horizon: int = 8
@@ -102,6 +104,8 @@ class Task:
     heuristic: str | None = None        # "module:factory" (ctx, noise) -> the "heuristic" source
     scripted: str | None = None         # "module:function" () -> the scripted expert's adapter
     #                                     (pipeline/sources/scripted_source.ExpertAdapter)
+    image: tuple[str, int, int] | None = None  # (camera, height, width) a seeing policy reads by
+    #                                            default (pipeline/envs/image_obs.py); None: state only
 
     def state_split(self, obs_dim: int) -> int | None:
         """N where observation[:N] is the robot's own state and observation[N:] the objects'
@@ -145,7 +149,8 @@ class Task:
 
     def success(self, info: dict) -> bool:
         if self.subtask_names:
-            return info_subtasks(info) >= len(self.subtask_names)
+            need = len(self.subtask_names) if self.success_subtasks is None else self.success_subtasks
+            return info_subtasks(info) >= need
         return info_success(info)
 
     @property
@@ -205,6 +210,22 @@ TASKS["kitchen"] = Task(
                    ("kettle", "site", "kettle_site"), ("light_switch", "site", "light_site"),
                    ("slide_cabinet", "site", "slide_site")),
     scripted="pipeline.sources.scripted_source:kitchen_expert")
+
+# The wiping task (pipeline/envs/wipe.py, in the spirit of the paper's wound cleaning): a pad on
+# three slide joints wipes a 4 x 4-cell mark at one of 9 places on a table; the observation is
+# the pad's position and velocity, the mark is seen only by the "top" camera. Its sub-tasks are
+# the 16 cells (the env lists the cleaned ones in `episode_task_completions`, as Kitchen does
+# its sub-tasks), so `subtasks` counts cleaned cells and their fraction is the paper's
+# normalised cleaned area; success is 15 of 16 (cleaned fraction >= 0.9). 100 steps of 0.04 s.
+WIPE_CELLS = tuple(f"cell{i}" for i in range(16))
+TASKS["wipe"] = Task(
+    "wipe", "BridgerWipe-v0", 6, 3, 100, fps=25.0, register="pipeline.envs.wipe:register",
+    subtask_names=WIPE_CELLS, success_subtasks=15, fraction_name="cleaned", obs_horizon=2, pred_horizon=16, action_horizon=8,
+    robot_type="wiping_pad_xyz", view_camera="top",
+    instruction="Wipe the red mark off the table.",
+    key_positions=(("pad", "site", "pad_centre"),),
+    heuristic="pipeline.sources.wipe_heuristic:make",
+    scripted="pipeline.sources.scripted_source:wipe_expert", image=("top", 48, 48))
 
 
 def get_task(name: str) -> Task:

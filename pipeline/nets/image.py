@@ -195,9 +195,10 @@ class ImageMLPConfig:
     time_embed_dim: int = 64
     heads: tuple[str, ...] = ("v", "s")
     activation: str = "mish"
-    channels: tuple[int, ...] = (32, 64, 128)
+    channels: tuple[int, ...] = (16, 32, 64)   # a training step of 64 windows at 48 x 48 on one core here:
+    #                                            92 ms; (32, 64, 128) about twice that (README, "Policies that see")
     embed_dim: int = 64
-    crop: int = 8
+    crop: int = 4          # pixels off each axis: 44 x 44 crops of 48 x 48 (Diffusion Policy: 76 of 84)
     groups: int = 8
 
     def __post_init__(self):

@@ -43,6 +43,8 @@ class SourceContext:
 class GaussianSource:
     """Standard normal in normalised action space: the diffusion-policy start."""
 
+    accepts_image_obs = True     # it ignores the observation, so one that sees is as good as any
+
     def __init__(self, ctx: SourceContext):
         self.ref, self.shape = "gaussian", (ctx.pred_horizon, ctx.action_dim)
 

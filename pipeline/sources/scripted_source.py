@@ -46,6 +46,8 @@ class ExpertAdapter:
     is_start: Callable[[np.ndarray, np.ndarray | None, object], bool]   # (obs, prev obs, episode)
     max_steps: int
     files: tuple[str, ...]                              # files[0]: the module that defines the expert
+    sees: tuple[str, int, int] | None = None            # (camera, height, width): the frame it reads,
+    #                                                     packed after the state (pipeline/envs/image_obs.py)
 
 
 def kitchen_expert() -> ExpertAdapter:
@@ -67,6 +69,18 @@ def door_expert() -> ExpertAdapter:
                          step=lambda ex, ep, o: ex.act_in(ep, o),
                          is_start=lambda o, prev, ep: prev is None or S.is_reset_obs(o),
                          max_steps=200, files=(S.__file__, A.__file__))
+
+
+def wipe_expert() -> ExpertAdapter:
+    from pipeline.envs import wipe as W  # noqa: PLC0415
+    from pipeline.sources import wipe_scripted as S  # noqa: PLC0415
+
+    return ExpertAdapter(make=lambda seed: S.ScriptedWipeExpert(seed=seed),
+                         new_episode=lambda ex, rng: ex.new_episode(rng),
+                         step=lambda ex, ep, o: ex.step(ep, o),
+                         is_start=lambda o, prev, ep: prev is None or S.is_reset_obs(o),
+                         max_steps=S.MAX_STEPS, files=(S.__file__, W.__file__),
+                         sees=S.SEES)
 
 
 def expert_adapter(task: str | None) -> ExpertAdapter | None:
@@ -111,6 +125,7 @@ class ScriptedSource:
         self.adapter = adapter
         self.expert = self.adapter.make(0)
         self.code_files = self.adapter.files
+        self.sees = self.adapter.sees          # the frame it must be given (None: the state alone)
         self._episodes: dict[object, _Row] = {}
 
     def _row(self, key, obs: np.ndarray, seed: int | None) -> _Row:
