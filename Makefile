@@ -49,7 +49,7 @@ bench: $(STAMP)
 clean:
 	rm -rf $(VENV) *.egg-info
 
-.PHONY: demo-door paper-door-human paper-adroit-expert paper-grasp paper-datasize paper-kitchen
+.PHONY: demo-door paper-door-human paper-adroit-expert paper-grasp paper-datasize paper-kitchen paper-cleaning
 demo-door: demo
 
 # The paper's Table I setting: the 25 DAPG human door demos; BRIDGeR (CVAE, heuristic,
@@ -74,6 +74,12 @@ paper-datasize: $(STAMP)
 # Power3 and Linear, Gaussian), residual (CVAE), DDIM; sub-tasks completed at K = 5, 20, 80.
 paper-kitchen: $(STAMP)
 	$(BRIDGER) demo --setting kitchen --budget $(BUDGET) --out runs/paper-kitchen-$(BUDGET) --executor $(EXECUTOR)
+
+# The paper's cleaning experiment (§VI, Table IV) on the simulated wiping task: 60 episodes of the
+# scripted wiping expert with the top camera's 48 x 48 frames; BRIDGeR (CVAE, heuristic, Gaussian),
+# residual (CVAE) and DDIM, all seeing the camera, at K = 5, 20, 80; cleaned fraction and success.
+paper-cleaning: $(STAMP)
+	$(BRIDGER) demo --setting wipe --budget $(BUDGET) --out runs/paper-cleaning-$(BUDGET) --executor $(EXECUTOR)
 
 paper-adroit-expert: $(STAMP)
 	$(BRIDGER) demo --setting adroit-expert --policies $(POLICIES) --budget $(BUDGET) --out runs/paper-adroit-expert-$(BUDGET) --executor $(EXECUTOR)

@@ -45,7 +45,8 @@ def demo(
     setting: str = typer.Option(default_of(DemoConfig, "setting"), help="door-scripted (the embedded scripted expert, nothing "
                                                        "downloaded) | door-human (the DAPG human demos, --demos) "
                                                        "| adroit-expert (DAPG expert rollouts, --policies) "
-                                                       "| kitchen (the scripted Franka Kitchen expert)"),
+                                                       "| kitchen (the scripted Franka Kitchen expert) "
+                                                       "| wipe (the wiping task, every model seeing the top camera)"),
     demos: Optional[str] = typer.Option(None, help="door-human: the DAPG demonstrations pickle"),
     policies: Optional[str] = typer.Option(None, help="adroit-expert: folder of the DAPG expert policies "
                                                       "(door-v0.pickle, hammer-v0.pickle, ...)"),

@@ -20,8 +20,8 @@ class SettingError(UserError):
     """An option that names no part of a setting (exit 2 from the CLI)."""
 
 TASK = "adroit-door"
-SETTINGS = ("door-scripted", "door-human", "adroit-expert", "kitchen")
-SETTING_TASK = {"kitchen": "kitchen"}    # the one task of a setting other than door (adroit-expert: --tasks)
+SETTINGS = ("door-scripted", "door-human", "adroit-expert", "kitchen", "wipe")
+SETTING_TASK = {"kitchen": "kitchen", "wipe": "wipe"}  # the one task of a setting other than door (adroit-expert: --tasks)
 EXPERT_TASKS = ("adroit-door", "adroit-hammer", "adroit-pen", "adroit-relocate")
 HEURISTIC_TASKS = tasks_with("heuristic")   # the tasks with a heuristic source (Task.heuristic)
 COLLECT_SEED = 1_000_000           # reset seed of the first demonstration episode
@@ -64,6 +64,9 @@ class Budget:
     # eval_seeds_of), so a cell still holds len(seeds) x episodes episodes
     train_seeds: tuple[int, ...] = (0,)
     models: tuple[str, ...] | None = None  # the columns run unless --models names others (Model.key); None: all
+    image: str | None = None                # the camera every model and the CVAE see (its frames recorded with
+    #                                         the data at camera_size; pipeline/envs/image_obs.py); None: the state
+    camera_size: str = "48x48"
 
 
 # The default network and budget for every setting (README, "Baselines that train"): a
@@ -117,6 +120,18 @@ BUDGETS: dict[str, dict[str, Budget]] = {
         "default": Budget(demos=100, cvae_steps=6000, steps=(5, 20, 80), episodes=20, seeds=(0, 1, 2), envs=20,
                           train_seeds=(0, 1, 2), **DEFAULT_NET),
         "paper": paper_budget(demos=300),
+    },
+    # wipe (the paper's cleaning experiment, §VI): `demos` episodes of the scripted wiping expert
+    # with the top camera's 48 x 48 frames; every model and the CVAE see them (net "image"). Its
+    # default is sized for an hour on 2 cores: an image training step costs ~15 times a state one
+    # (README, "Policies that see").
+    "wipe": {
+        "tiny": Budget(demos=2, cvae_steps=10, train_steps=6, batch_size=16, warmup_steps=2, steps=(5, 20),
+                       episodes=1, seeds=(0,), envs=1, rerun_episodes=1, net="image", hidden=32, depth=1,
+                       image="top"),
+        "default": Budget(demos=60, cvae_steps=3000, steps=(5, 20, 80), episodes=20, seeds=(0, 1, 2), envs=20,
+                          train_seeds=(0, 1, 2), net="image", hidden=128, depth=3, train_steps=2000, batch_size=64,
+                          warmup_steps=200, image="top"),
     },
 }
 
@@ -180,6 +195,10 @@ MODELS = {
     # the paper's Kitchen columns (a CVAE source only), Table I
     "kitchen": (Model("bridger", "cvae"), Model("bridger", "cvae", "linear"), Model("bridger", "gaussian"),
                 Model("residual", "cvae"), Model("ddim", None)),
+    # the paper's cleaning columns (Table IV): BRIDGeR from the CVAE, the heuristic and the Gaussian, the
+    # residual policy on the CVAE, DDIM; every one sees the top camera
+    "wipe": (Model("bridger", "cvae"), Model("bridger", "heuristic"), Model("bridger", "gaussian"),
+             Model("residual", "cvae"), Model("ddim", None)),
 }
 # columns a setting can run when --models names them, beside MODELS (its full table)
 EXTRA_MODELS = {

@@ -130,7 +130,8 @@ def fit_cvae(dataset: str, name: str, b: Budget, device: str, threads: int | Non
     cfg = fit_stage.FitSourceConfig(dataset=dataset, out=name, windows=windows, obs_horizon=b.obs_horizon,
                                     pred_horizon=b.pred_horizon, action_horizon=b.action_horizon,
                                     steps=b.cvae_steps, batch_size=b.batch_size,
-                                    hidden=b.cvae_hidden, device=device, overwrite=overwrite)
+                                    hidden=b.cvae_hidden, device=device, overwrite=overwrite,
+                                    **({"image": b.image} if b.image else {}))
     set_done = start("fitting the CVAE", b.cvae_steps)
     with torch_threads(threads):
         res = fit_stage.run(cfg, progress=lambda step, _row: set_done(step + 1))
@@ -146,7 +147,7 @@ def train_config(m: Model, dataset: str, cvae_run: str, name: str, b: Budget, cf
     return train_stage.TrainRunConfig(
         dataset=dataset, method=m.method, source=source, interpolant=m.interpolant, power=3,
         gamma_scale=cfg.gamma_scale, eps_scale=cfg.eps_scale, sampler=cfg.sampler, velocity=cfg.velocity,
-        prediction=cfg.prediction, net=b.net,
+        prediction=cfg.prediction, net=b.net, image=b.image,
         down_dims=b.down_dims, hidden=b.hidden, depth=b.depth, obs_horizon=b.obs_horizon,
         pred_horizon=b.pred_horizon, action_horizon=b.action_horizon, steps=b.train_steps,
         batch_size=b.batch_size, lr=b.lr, windows=windows_of(cfg), coupling=m.coupling,

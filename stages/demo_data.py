@@ -122,8 +122,9 @@ def ingest_scripted(name: str, task: str, b: Budget, overwrite: bool, log: Log, 
     from pipeline.sources.scripted_source import scripted_policy  # noqa: PLC0415
 
     _, code = scripted_policy(task, 0)
+    camera = dict(camera=b.image, camera_size=b.camera_size) if b.image else {}   # the frames the models see
     cfg = ingest_stage.IngestConfig(source=f"rollout:{task}", name=name, task=task, policy="scripted",
-                                    episodes=b.demos, seed=COLLECT_SEED)
+                                    episodes=b.demos, seed=COLLECT_SEED, **camera)
     return _ingest(cfg, {"expert": code.resolve()}, f"{b.demos} episodes of the scripted {task} expert",
                    overwrite, log, start)
 
@@ -134,7 +135,7 @@ def make_data(cfg, task: str, name: str, b: Budget, log: Log, start: Start) -> t
         return ("collect", *collect_scripted(name, b, cfg.overwrite, log, start))
     if cfg.setting == "door-human":
         return ("ingest", *ingest_human(name, cfg.demos, cfg.overwrite, log, start))
-    if cfg.setting == "kitchen":
+    if cfg.setting in ("kitchen", "wipe"):
         return ("ingest", *ingest_scripted(name, task, b, cfg.overwrite, log, start))
     return (f"ingest {task}", *ingest_expert(name, task, expert_policy(cfg.policies, task), b, cfg.overwrite,
                                              log, start))

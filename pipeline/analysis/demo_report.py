@@ -164,11 +164,13 @@ def write_report(folder: Path, cfg, b, df: pl.DataFrame, stats: list[dict], tabl
     sentence, rows = headline(stats, b.steps)
     lines = [f"# BRIDGeR demo: {cfg.setting} ({cfg.budget} budget)", ""]
     body = table_md[table_md.index("\n## "):].strip() if "\n## " in table_md else table_md
-    lines += ["Cells: mean ± std over seeds of the per-seed success rate; K = 0 is the source alone "
+    lines += ["Cells: mean ± std over seeds of the per-seed score (the success rate; Kitchen: sub-tasks "
+              "completed; wipe: the cleaned fraction of the mark); K = 0 is the source alone "
               "(DDIM's K = 0 is the Gaussian). Layout of the paper's Table I (stages.report: report/table.md).",
               "", body.replace("## ", "### "), ""]
     lines += ["![success against K](report/success_vs_steps.png)", "", f"**BRIDGeR vs DDIM at K ≤ 5.** {sentence}", ""]
     lines += _se_table(stats)
+    lines += _roughness_table(df)
     lines += ["## Standard errors", "",
               "Success rate over all episodes of the cell; SE(seeds) = sample std of the per-seed rates "
               "(ddof 1) / sqrt(seeds); SE(binomial) = sqrt(p(1 − p) / episodes). The table's ± is the "
@@ -201,11 +203,34 @@ def write_report(folder: Path, cfg, b, df: pl.DataFrame, stats: list[dict], tabl
 
 
 
+def _roughness_table(df: pl.DataFrame) -> list[str]:
+    """Trajectory roughness (the paper's Table V: the mean norm of the executed actions' second
+    difference, per episode) per column and K, mean over the cell's episodes."""
+    if "roughness" not in df.columns or df["roughness"].null_count() == df.height:
+        return []
+    from pipeline.analysis.tables import PAPER_CLEANING_ROUGHNESS, column_label  # noqa: PLC0415
+
+    g = (df.group_by(["task", "method", "source_kind", "interpolant", "steps"])
+         .agg(pl.col("roughness").mean().alias("r"), pl.len().alias("n"))
+         .sort(["task", "method", "source_kind", "interpolant", "steps"]))
+    lines = ["## Trajectory roughness", "",
+             "Mean over the cell's episodes of the mean norm of the executed actions' second difference "
+             "(the paper's Table V; lower is smoother), in the env's action units.", "",
+             "| task | column | K | episodes | roughness |", "|---|---|---|---|---|"]
+    for row in g.iter_rows(named=True):
+        col = (row["method"], row["source_kind"], row["interpolant"])
+        paper = PAPER_CLEANING_ROUGHNESS.get(col) if row["task"] == "wipe" else None
+        extra = f" (paper, K = 5: {paper[0]:.2f} ± {paper[1]:.2f})" if paper and row["steps"] == 5 else ""
+        lines.append(f"| {row['task']} | {column_label(col)} | {row['steps']} | {row['n']} | {row['r']:.4f}{extra} |")
+    return lines + [""]
+
+
 def facts(cfg, b, metas: dict[str, tuple[dict, Path, dict]], params: dict,
            walls: dict, skipped: dict, wall: float, rerun_run: Path, rerun_k: int, rrd: Path) -> dict:
     n_params = sorted(set(params.values()))
     net = (f"U-Net, down_dims {','.join(map(str, b.down_dims))}" if b.net == "unet"
-           else f"residual MLP, width {b.hidden}, {b.depth} blocks")
+           else f"image encoder (GroupNorm CNN + spatial softmax) and residual MLP, width {b.hidden}, {b.depth} blocks"
+           if b.net == "image" else f"residual MLP, width {b.hidden}, {b.depth} blocks")
     data_lines, cvae_params = [], []
     for task, (data_meta, dataset, cvae_figs) in metas.items():
         prov = data_meta.get("provenance", {})
@@ -225,6 +250,15 @@ def facts(cfg, b, metas: dict[str, tuple[dict, Path, dict]], params: dict,
                               f"{rate if rate is None else f'{rate:.2f}'} of them), {data_meta.get('num_steps')} "
                               f"steps, dataset {dataset}; the paper's numbers beside ours are from D4RL "
                               f"kitchen-mixed, other data.")
+        elif cfg.setting == "wipe":
+            rate = data_meta.get("success_rate")
+            cams = ", ".join(f"{k} {v.get('height')}x{v.get('width')}" for k, v in (data_meta.get("cameras") or {}).items())
+            data_lines.append(f"Demonstrations: {data_meta.get('num_episodes')} episodes of the scripted wiping expert "
+                              f"(it reads the mark from the top camera and wipes it left to right or top to bottom), "
+                              f"every episode kept (cleaned fraction >= 0.9 in "
+                              f"{rate if rate is None else f'{rate:.2f}'} of them), {data_meta.get('num_steps')} steps, "
+                              f"camera frames {cams}, dataset {dataset}. Every model and the CVAE see the "
+                              f"{b.image} camera (net image); the metric is cleaned cells of 16 (fraction = /16).")
         else:
             rate = data_meta.get("success_rate")
             data_lines.append(f"{task}: {data_meta.get('num_episodes')} rollouts of the DAPG expert "

@@ -70,6 +70,19 @@ PAPER_KITCHEN_LARGE: dict[tuple[str, str, str], dict[int, tuple[float, float]]] 
                                40: (1.99, 0.04), 80: (1.92, 0.02)},
 }
 
+# The paper's cleaning experiment (Table IV, real robot: a Shadow hand on a UR5e wiping a mark off a
+# surgical practice model, 60 demonstrations): normalised cleaned area, mean ± std over the 9 mark
+# positions; and its roughness (Table V, the mean norm of the actions' second difference, at K = 5).
+# Shown beside the wiping task's cleaned fraction (another robot, task and action space: the shape
+# of the comparison, not the numbers, is what carries over).
+PAPER_CLEANING: dict[tuple[str, str, str], dict[int, tuple[float, float]]] = {
+    ("bridger", "cvae", "power3"): {0: (0.00, 0.00), 5: (0.46, 0.42), 20: (0.47, 0.39), 80: (0.32, 0.31)},
+    ("bridger", "heuristic", "power3"): {0: (0.14, 0.31), 5: (0.50, 0.35), 20: (0.51, 0.33), 80: (0.31, 0.29)},
+    ("ddim", "gaussian", ""): {0: (0.00, 0.00), 5: (0.19, 0.25), 20: (0.27, 0.33), 80: (0.16, 0.15)},
+}
+PAPER_CLEANING_ROUGHNESS = {("bridger", "cvae", "power3"): (0.12, 0.01), ("bridger", "heuristic", "power3"): (0.08, 0.01),
+                            ("ddim", "gaussian", ""): (0.34, 0.02)}
+
 _COUPLING_LABEL = {"ot": "OT coupling", "posterior": "posterior coupling"}
 
 
@@ -93,12 +106,14 @@ def load(folders) -> tuple[pl.DataFrame, list[dict]]:
         if "coupling" in df.columns:   # a coupling other than independent is its own column: "cvae+posterior"
             other = ~pl.col("coupling").fill_null("").is_in(["", "independent"])
             kind = pl.when(other).then(kind + "+" + pl.col("coupling")).otherwise(kind)
+        if "roughness" not in df.columns:
+            df = df.with_columns(pl.lit(None, dtype=pl.Float64).alias("roughness"))
         df = df.with_columns(kind.alias("source_kind"),
                              pl.lit(summary.get("data_kind") or "").alias("data_kind"),
                              pl.lit(summary.get("metric") or "success").alias("metric"),
                              pl.lit(str(folder)).alias("eval"))
         frames.append(df.select(["task", "method", "source", "source_kind", "interpolant", "steps", "seed",
-                                 "success", "subtasks", "data_kind", "metric", "eval"]))
+                                 "success", "subtasks", "data_kind", "metric", "eval", "roughness"]))
         summaries.append({**summary, "folder": str(folder)})
     if not frames:
         raise ReportError("report: give at least one evaluation folder")
@@ -112,6 +127,10 @@ def cells(df: pl.DataFrame) -> pl.DataFrame:
     per_seed = df.group_by(["task", "method", "source_kind", "interpolant", "steps", "eval", "seed", "metric"]).agg(
         pl.when(pl.col("metric").first() == "subtasks").then(pl.col("subtasks").cast(pl.Float64).mean())
         .otherwise(pl.col("success").cast(pl.Float64).mean()).alias("score"))
+    # a task that scores the fraction of its sub-tasks done (wipe: the cleaned fraction) shows that fraction
+    per_seed = per_seed.with_columns(pl.col("score") / pl.col("task").replace_strict(
+        {t: float(n) for t in per_seed["task"].unique().to_list() if (n := _fraction_of(t))}, default=1.0,
+        return_dtype=pl.Float64))
     # in a fixed order: groups come in none, and a mean summed in another order can differ in the last bit
     per_seed = per_seed.sort(["task", "method", "source_kind", "interpolant", "steps", "eval", "seed"])
     return per_seed.group_by(["task", "method", "source_kind", "interpolant", "steps", "metric"], maintain_order=True).agg(
@@ -181,6 +200,8 @@ def paper_numbers(df: pl.DataFrame, task: str) -> dict | None:
     ours may be the scripted expert's, which the report's data line says)."""
     if task == "kitchen":
         return PAPER_KITCHEN_LARGE
+    if task == "wipe":
+        return PAPER_CLEANING
     if task != PAPER_TASK:
         return None
     kinds = df.filter((pl.col("task") == task) & (pl.col("method") != "source"))["data_kind"].unique().to_list()
@@ -196,7 +217,8 @@ def markdown(df: pl.DataFrame, c: pl.DataFrame) -> str:
         columns, ks, grid = task_grid(c, task)
         paper = paper_numbers(df, task)
         metric = c.filter(pl.col("task") == task)["metric"][0]
-        lines += [f"## {task}" + (" (sub-tasks)" if metric == "subtasks" else " (success rate)"), ""]
+        label = metric_label(task, metric)
+        lines += [f"## {task}" + (" (sub-tasks)" if label == "sub-tasks completed" else f" ({label})"), ""]
         if paper:
             lines += ["Beside ours, in parentheses: the paper's number for the same column and K "
                       "(Tables I / IX and the Large-data interpolant table, 3 seeds × 100 episodes).", ""]
@@ -215,6 +237,24 @@ def markdown(df: pl.DataFrame, c: pl.DataFrame) -> str:
         seeds = sorted({int(v[2]) for v in grid.values()})
         lines += ["", f"Seeds per cell: {', '.join(map(str, seeds))}.", ""]
     return "\n".join(lines) + "\n"
+
+
+def _fraction_of(task: str) -> int | None:
+    """The number of sub-tasks a task's score is the fraction of (`Task.fraction_name`), else None."""
+    from pipeline.envs.registry import TASKS  # noqa: PLC0415
+
+    t = TASKS.get(task)
+    return len(t.subtask_names) if t is not None and t.fraction_name else None
+
+
+def metric_label(task: str, metric: str) -> str:
+    """What a task's cells are: "success rate", "sub-tasks completed", "cleaned fraction"."""
+    from pipeline.envs.registry import TASKS  # noqa: PLC0415
+
+    t = TASKS.get(task)
+    if metric == "subtasks" and t is not None and t.fraction_name:
+        return f"{t.fraction_name} fraction"
+    return "sub-tasks completed" if metric == "subtasks" else "success rate"
 
 
 def _task_order(task: str):
@@ -254,8 +294,8 @@ def plot(df: pl.DataFrame, c: pl.DataFrame, path: Path) -> Path:
         ax.set_xticklabels([str(k) for k in sorted(ticks)])
         metric = c.filter(pl.col("task") == task)["metric"][0]
         ax.set_xlabel("diffusion steps K")
-        ax.set_ylabel("sub-tasks completed" if metric == "subtasks" else "success rate")
-        if metric != "subtasks":
+        ax.set_ylabel(metric_label(task, metric))
+        if metric_label(task, metric) != "sub-tasks completed":
             ax.set_ylim(-0.03, 1.03)
         ax.set_title(task)
         ax.grid(alpha=0.3)

@@ -12,9 +12,13 @@ x, y in [-0.3, 0.3] m and z in [-0.03, 0.12] m (a target below the table's top p
 onto it); and a mark, a 4 x 4 grid of 3 cm cells (12 cm square), at one of 9 positions
 (x, y in {-0.18, 0, 0.18}), drawn at reset. A top-down camera "top" sees the whole table.
 
-Cleaning is contact-based: after every control step, each mark cell whose centre lies under
+Cleaning is contact-based: after every physics step, each mark cell whose centre lies under
 the pad's footprint while the pad touches the table (a MuJoCo contact between the two geoms)
-is cleaned, and disappears from the image (its geom turns transparent). The score is the
+and slides no faster than 0.5 m/s (MAX_WIPE_SPEED) is cleaned, and disappears from the image
+(its geom turns transparent). The speed rule keeps flailing from scrubbing the mark off: the
+scripted expert wipes at 0.22 m/s (0.39 at most, 20 episodes), while uniformly random actions
+(N(0, 1) clipped to the box) touch the table at 2.6 m/s (median) and without the rule cleaned
+0.17 of the mark on average (20 episodes). The score is the
 **cleaned fraction** of the mark's 16 cells (the paper's normalised cleaned area), reported in
 `info["cleaned"]`; `info["cleaned_cells"]` is the count and `info["success"]` is True from
 the step the fraction reaches 0.9 (SUCCESS_FRACTION). The reward is the fraction newly cleaned
@@ -35,6 +39,7 @@ FRAME_SKIP = 20
 TIMESTEP = 0.002
 CAMERA = "top"
 SUCCESS_FRACTION = 0.9
+MAX_WIPE_SPEED = 0.5             # m/s: a pad sliding faster skims over the mark and cleans nothing
 
 TABLE_HALF = 0.3
 PAD_HALF = 0.03                  # the pad's half width (x and y), metres
@@ -145,7 +150,7 @@ class WipeEnv(_gym().Env):
 
     def _clean(self) -> int:
         """Clean the cells under the pad if it touches the table; returns how many were new."""
-        if not self._touching():
+        if not self._touching() or np.hypot(*self.data.qvel[:2]) > MAX_WIPE_SPEED:
             return 0
         centre = MARKS[self.mark] + self._offsets                              # (16, 2) world
         under = (np.abs(centre - self.data.qpos[:2]) < PAD_HALF).all(axis=1) & ~self.cleaned
