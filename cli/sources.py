@@ -32,7 +32,9 @@ def fit_source(
     seed: int = typer.Option(default_of(FitSourceConfig, "seed"), help="seed of the weights, batches, latents and subsets"),
     windows: Optional[int] = typer.Option(None, help="keep this many training windows (spread evenly)"),
     episodes: Optional[int] = typer.Option(None, help="keep this many episodes (spread evenly)"),
+    image: Optional[str] = typer.Option(default_of(FitSourceConfig, "image"), "--image", help="a CVAE that sees: this camera's frames (the dataset's frames/CAMERA.parquet) packed after each state, each encoded by a small CNN; use it where observations see (train --image CAMERA, or evaluate it bare: the frames rendered live)"),
     device: str = typer.Option(default_of(FitSourceConfig, "device"), help="auto | cpu | cuda[:N]"),
+    threads: Optional[int] = typer.Option(default_of(FitSourceConfig, "threads"), help="torch CPU threads for the fit [default: torch's]"),
     overwrite: bool = typer.Option(default_of(FitSourceConfig, "overwrite"), help="refit and replace an existing run"),
 ) -> None:
     """Fit a source (the CVAE, or another kind with a fit) on DATASET into $BRIDGER_RUNS/NAME; use it
@@ -43,7 +45,7 @@ def fit_source(
                                 pred_horizon=pred_horizon, action_horizon=action_horizon, steps=steps,
                                 batch_size=batch_size, lr=lr, latent_dim=latent_dim, hidden=hidden,
                                 depth=depth, beta=beta, seed=seed, windows=windows, episodes=episodes,
-                                device=device, overwrite=overwrite)
+                                image=image, device=device, threads=threads, overwrite=overwrite)
     with Progress(TextColumn("fitting {task.fields[kind]}"), BarColumn(), MofNCompleteColumn(),
                   TextColumn("loss {task.fields[loss]}"), TimeElapsedColumn(),
                   console=Console(stderr=True), transient=True) as bar:

@@ -110,7 +110,9 @@ class FitSourceConfig:
     seed: int = 0
     windows: int | None = None
     episodes: int | None = None
+    image: str | None = None    # the camera the CVAE sees (the dataset's frames/CAMERA.parquet); None: the state alone
     device: str = "auto"
+    threads: int | None = None  # torch's CPU threads for the fit (None: as they are)
     overwrite: bool = False
 
 

@@ -4,7 +4,10 @@ $BRIDGER_RUNS/NAME/ (cvae.safetensors, config.json, normalizer.json, manifest.js
 The dataset's domain (stages/domains.py) gives the window (horizons not given: the task's),
 the windows' loader and the fit's extra arguments: on a grasp dataset (meta task "grasp") the
 window is one step and the CVAE conditions on a PointNet encoding of the cloud, with the grasp
-normaliser (stages/grasp.py, pipeline/grasp/model.py).
+normaliser (stages/grasp.py, pipeline/grasp/model.py). With --image CAMERA the windows'
+observations see (pipeline/data/image_windows.py: the dataset's frames/CAMERA.parquet packed
+after each state, the image normaliser) and the kind's fit is given `image=` the ImageSpec;
+the frames file is an input of the manifest like the table.
 
 A kind is fitted by its record's fit function (pipeline/sources/kinds.py: today only the CVAE,
 pipeline/sources/cvae.py's `fit_source_run`); the other kinds need no fit and are named
@@ -27,6 +30,7 @@ from pipeline.data.dataset import META_FILE, TABLE_FILE, load_meta
 from pipeline.data.steps import DataError
 from pipeline.data.windows import WindowSpec
 from pipeline.store import device as resolve_device
+from pipeline.store import threads as torch_threads
 from pipeline.sources.kinds import SOURCE_KINDS, fit_kinds
 from stages.common import StageError, atomic_dir, check_out
 from stages.configs import FitSourceConfig  # the config, light: the CLI reads its defaults
@@ -36,6 +40,7 @@ from pipeline.store import find_dataset, output_lock, runs_dir
 from pipeline.manifest import make_manifest, manifest_is_current, write_json
 
 STAGE = "fit-source"
+IMAGE_KINDS = ("cvae",)     # kinds whose fit takes windows that see (`image=`)
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 
 
@@ -78,6 +83,10 @@ def _check(cfg: FitSourceConfig) -> None:
         raise StageError(f"--device {cfg.device!r}: expected auto, cpu or cuda[:N]")
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
         raise StageError(f"--device {cfg.device}: CUDA is not available here (use cpu or auto)")
+    if cfg.threads is not None and cfg.threads < 1:
+        raise StageError(f"--threads must be at least 1 (got {cfg.threads})")
+    if cfg.image is not None and cfg.kind not in IMAGE_KINDS:
+        raise StageError(f"--image {cfg.image}: --kind {cfg.kind} cannot see (only {', '.join(IMAGE_KINDS)})")
 
 
 def _spec(cfg: FitSourceConfig, meta: dict) -> WindowSpec:
@@ -89,9 +98,35 @@ def resolved(cfg: FitSourceConfig, meta: dict, dataset: Path) -> dict:
     since neither changes what is fitted)."""
     spec = _spec(cfg, meta)
     out = asdict(cfg) | asdict(spec) | {"dataset": str(dataset.resolve())}
-    out.pop("overwrite")
-    out.pop("device")
+    for runtime in ("overwrite", "device", "threads"):
+        out.pop(runtime)
+    if out["image"] is None:
+        out.pop("image")        # as every run fitted on the state alone before --image: still current
     return out
+
+
+def _inputs(cfg: FitSourceConfig, meta: dict, dataset: Path) -> dict:
+    """The manifest's inputs: the table and meta.json, and with --image the camera's frames
+    (StageError, before anything is written, for a camera the dataset has not)."""
+    inputs = {"steps": dataset / TABLE_FILE, "meta": dataset / META_FILE}
+    if cfg.image is not None:
+        from pipeline.data.extras import frames_path  # noqa: PLC0415
+        from pipeline.data.image_windows import image_spec_of  # noqa: PLC0415
+
+        domain = domain_of(meta)
+        if domain.source_fit_kwargs(meta):
+            raise StageError(f"--image {cfg.image}: a {domain.name} dataset's source has its own observation "
+                             f"encoder ({', '.join(domain.source_fit_kwargs(meta))}); fit it without --image")
+        try:
+            image_spec_of(meta, cfg.image, dataset)
+        except DataError as exc:
+            raise StageError(f"--image {cfg.image}: {exc}") from None
+        frames = frames_path(dataset, cfg.image)
+        if not frames.is_file():
+            raise StageError(f"--image {cfg.image}: {frames}: missing (meta.json lists camera "
+                             f"{cfg.image!r}; re-ingest the dataset with `--camera {cfg.image}`)")
+        inputs["frames"] = frames
+    return inputs
 
 
 def run(cfg: FitSourceConfig, progress: Callable[[int, dict], None] | None = None) -> FitSourceResult:
@@ -104,7 +139,7 @@ def run(cfg: FitSourceConfig, progress: Callable[[int, dict], None] | None = Non
         raise StageError(str(exc)) from exc
     final = out_folder(cfg, dataset)
     config = resolved(cfg, meta, dataset)
-    inputs = {"steps": dataset / TABLE_FILE, "meta": dataset / META_FILE}
+    inputs = _inputs(cfg, meta, dataset)
     if final.exists() and not cfg.overwrite and manifest_is_current(final, STAGE, config, inputs):
         return FitSourceResult(final, True, _old_figures(final))
     with output_lock(final):     # one writer of `final`, from the first check to the rename
@@ -114,7 +149,8 @@ def run(cfg: FitSourceConfig, progress: Callable[[int, dict], None] | None = Non
             raise StageError(f"{final}: already exists with another config or dataset "
                              f"(pass --overwrite to replace it)")
         check_out(final, cfg.overwrite, STAGE)
-        return _fit(cfg, dataset, meta, final, config, inputs, progress)
+        with torch_threads(cfg.threads):
+            return _fit(cfg, dataset, meta, final, config, inputs, progress)
 
 
 def _fit(cfg: FitSourceConfig, dataset: Path, meta: dict, final: Path, config: dict, inputs: dict,
@@ -122,13 +158,23 @@ def _fit(cfg: FitSourceConfig, dataset: Path, meta: dict, final: Path, config: d
     spec = WindowSpec(config["obs_horizon"], config["pred_horizon"], config["action_horizon"])
     t0 = time.perf_counter()
     domain = domain_of(meta)
+    kwargs = dict(domain.source_fit_kwargs(meta))
     try:
-        data = domain.load_windows(dataset, meta, spec, windows=cfg.windows, episodes=cfg.episodes, seed=cfg.seed)
+        if cfg.image is not None:   # the camera's frames packed into every observation
+            from pipeline.data.image_windows import load_image_windows  # noqa: PLC0415
+
+            data, kwargs["image"] = load_image_windows(dataset, spec, cfg.image, windows=cfg.windows,
+                                                       episodes=cfg.episodes, seed=cfg.seed)
+        else:
+            data = domain.load_windows(dataset, meta, spec, windows=cfg.windows, episodes=cfg.episodes,
+                                       seed=cfg.seed)
     except (DataError, ValueError) as exc:
         raise StageError(f"{dataset}: {exc}") from exc
     device = resolve_device(cfg.device)
-    save, figures = SOURCE_KINDS[cfg.kind].fitter()(cfg, data, meta, spec, device, progress,
-                                                    **domain.source_fit_kwargs(meta))
+    try:
+        save, figures = SOURCE_KINDS[cfg.kind].fitter()(cfg, data, meta, spec, device, progress, **kwargs)
+    except ValueError as exc:       # the model's config refuses the data (a crop larger than the frames, ...)
+        raise StageError(f"--kind {cfg.kind}: {exc}") from None
     with atomic_dir(final, overwrite=cfg.overwrite, kinds=STAGE) as tmp:
         save(tmp)
         figures["wall_s"] = time.perf_counter() - t0

@@ -180,6 +180,12 @@ def _source(cfg: TrainRunConfig, meta: dict, spec: WindowSpec, data: WindowDatas
         raise StageError(f"--source {ref} with --image {cfg.image}: this source reads the state vector only and "
                          f"cannot take an observation that sees (the frame packed after the state); "
                          f"gaussian and the wipe task's heuristic can")
+    sees = getattr(source, "sees", None)        # a source that reads a frame itself (a CVAE that sees)
+    if cfg.image is not None and sees is not None:
+        image = _image_spec(cfg, meta)
+        if tuple(sees) != (image.camera, image.height, image.width):
+            raise StageError(f"--source {ref} reads camera {sees[0]!r} at {sees[1]}x{sees[2]}; --image {cfg.image} "
+                             f"packs camera {image.camera!r} at {image.height}x{image.width}")
     want = (2, spec.pred_horizon, meta["action_dim"])
     if tuple(out.shape) != want:
         raise StageError(f"--source {ref}: gives action chunks of shape {tuple(out.shape)[1:]}; "

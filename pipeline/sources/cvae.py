@@ -19,6 +19,15 @@ Size: hidden=512, depth=2 is ~1M parameters on Adroit door; hidden=1024 gives th
 A run folder holds cvae.safetensors, config.json ({"kind": "cvae", "model": CvaeConfig,
 "window", "obs_dim", "action_dim", "task", "dataset", "train": CvaeTrainConfig, ...}) and
 normalizer.json; `load_cvae` reads it back and `CvaeSource` samples from it.
+
+A CVAE that sees (image_height, image_width > 0; `bridger fit-source DATASET --image CAMERA`)
+is given packed observations (pipeline/envs/image_obs.py): each step the state (obs_dim
+values), then one camera frame's 3·h·w pixels in CHW order, normalised to [-1, 1]. Each frame
+is encoded by a small CNN (pipeline/nets/image.py's ImageEncoder, a random crop while
+training, the centre crop otherwise, as ImageMLPNet does) and the encoder's and decoder's MLPs
+see the To embeddings and the To states, obs_horizon·(image_embed + obs_dim) values. Its run's
+config.json holds "image": ImageSpec.to_dict() (the camera it reads) and its normalizer.json
+the image normaliser (`image_normalizer`: the state's min-max, pixels [0, 255] -> [-1, 1]).
 """
 from __future__ import annotations
 
@@ -61,11 +70,24 @@ class CvaeConfig:
     points: int = 0
     point_widths: tuple[int, ...] = (32, 64, 128)
     point_embed: int = 64
+    # image observations (a camera's frames, `fit-source --image CAMERA`): image_height and
+    # image_width > 0 say each step's observation is the state (obs_dim values) then one
+    # RGB frame, 3·h·w values in CHW order in [-1, 1]; each frame is encoded by an
+    # ImageEncoder (pipeline/nets/image.py) of these channels (GroupNorm of image_groups)
+    # into image_embed features, after a crop of image_crop pixels off each axis (random
+    # while training, centre otherwise); the MLPs see the To embeddings and the To states
+    image_height: int = 0
+    image_width: int = 0
+    image_channels: tuple[int, ...] = (16, 32, 64)
+    image_embed: int = 64
+    image_crop: int = 4
+    image_groups: int = 8
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "point_widths", tuple(int(w) for w in self.point_widths))
+        object.__setattr__(self, "image_channels", tuple(int(c) for c in self.image_channels))
         for f in fields(self):
-            if f.name in ("points", "point_widths"):
+            if f.name in ("points", "point_widths", "image_height", "image_width", "image_channels", "image_crop"):
                 continue
             if getattr(self, f.name) < 1:
                 raise ValueError(f"cvae: {f.name} must be >= 1, got {getattr(self, f.name)}")
@@ -73,11 +95,44 @@ class CvaeConfig:
                                                 or min(self.point_widths) < 1)):
             raise ValueError(f"cvae: points {self.points} needs obs_dim = 3 x points ({self.obs_dim}) "
                              f"and positive point_widths {self.point_widths}")
+        if self.image_height or self.image_width:
+            self._check_image()
+
+    def _check_image(self) -> None:
+        from pipeline.nets.image import conv_out  # noqa: PLC0415
+
+        h, w, ch = self.image_height, self.image_width, self.image_channels
+        if h < 1 or w < 1:
+            raise ValueError(f"cvae: image_height and image_width must both be >= 1 (or both 0: no image), "
+                             f"got {h} x {w}")
+        if self.points:
+            raise ValueError("cvae: points and an image cannot be combined (one observation encoder)")
+        if not ch or min(ch) < 1 or any(c % self.image_groups for c in ch):
+            raise ValueError(f"cvae: image_channels {ch} must be positive multiples of image_groups "
+                             f"{self.image_groups}")
+        side = min(h, w) - self.image_crop
+        if self.image_crop < 0 or conv_out(max(side, 0), len(ch)) < 2:
+            raise ValueError(f"cvae: image_crop {self.image_crop} on {h} x {w} frames leaves "
+                             f"{max(side, 0)} px, under 2 x 2 positions after {len(ch)} stride-2 stages")
+
+    @property
+    def sees(self) -> bool:
+        """Whether each observation carries a camera frame after the state."""
+        return self.image_height > 0
+
+    @property
+    def obs_in(self) -> int:
+        """Values of one step's observation as given: the state, and the packed frame if it sees."""
+        return self.obs_dim + (3 * self.image_height * self.image_width if self.sees else 0)
 
     @property
     def obs_flat(self) -> int:
         """Width of the observation feature the MLPs see."""
-        return self.point_embed if self.points else self.obs_horizon * self.obs_dim
+        if self.points:
+            return self.point_embed
+        if self.sees:
+            return self.obs_horizon * (self.image_embed + self.obs_dim)
+        return self.obs_horizon * self.obs_dim
 
     @property
     def action_flat(self) -> int:
@@ -122,15 +177,33 @@ class Cvae(nn.Module):
         if cfg.points:
             from pipeline.nets.pointnet import PointNetEncoder  # noqa: PLC0415
             self.points_encoder = PointNetEncoder(cfg.point_widths, cfg.point_embed)
+        if cfg.sees:
+            from pipeline.nets.image import ImageEncoder  # noqa: PLC0415
+            self.image_encoder = ImageEncoder(cfg.image_channels, cfg.image_embed, groups=cfg.image_groups)
 
     def features(self, obs: Tensor) -> Tensor:
-        """obs (B, To, O) -> (B, obs_flat): flattened, or the PointNet encoding of the last cloud."""
+        """obs (B, To, O) -> (B, obs_flat): flattened, the PointNet encoding of the last cloud,
+        or (a CVAE that sees) each step's frame embedding then its state, flattened."""
         if self.cfg.points:
             if not torch.is_grad_enabled():  # sampling: one cloud repeated is encoded once
                 from pipeline.nets.pointnet import encode_distinct  # noqa: PLC0415
                 return encode_distinct(self.points_encoder, obs[:, -1])
             return self.points_encoder(obs[:, -1].reshape(obs.shape[0], self.cfg.points, 3))
+        if self.cfg.sees:
+            return self._image_features(obs)
         return obs.flatten(1)
+
+    def _image_features(self, obs: Tensor) -> Tensor:
+        from pipeline.nets.image import crop_frames, unpack_image_obs  # noqa: PLC0415
+
+        c = self.cfg
+        check_obs_width(obs, c)
+        B, To = obs.shape[0], obs.shape[1]
+        state, images = unpack_image_obs(obs, c.obs_dim, c.image_height, c.image_width)  # (B, To, S), (B, To, 3, h, w)
+        images = images.reshape(B * To, 3, c.image_height, c.image_width)
+        images = crop_frames(images, c.image_crop, random=self.training and torch.is_grad_enabled())
+        emb = self.image_encoder(images).reshape(B, To, c.image_embed)
+        return torch.cat([emb, state], dim=-1).reshape(B, c.obs_flat)
 
     def encode(self, action: Tensor, obs: Tensor) -> tuple[Tensor, Tensor]:
         return self._encode(action, self.features(obs))
@@ -178,6 +251,24 @@ class Cvae(nn.Module):
         return _decoder_noise(self.decode(mu + torch.exp(0.5 * logvar) * eps, obs), decoder_noise, generator)
 
 
+def check_obs_width(obs: Tensor, cfg: CvaeConfig) -> None:
+    """ValueError, saying what the CVAE reads, unless obs is (B, obs_horizon, cfg.obs_in)."""
+    if obs.dim() == 3 and tuple(obs.shape[1:]) == (cfg.obs_horizon, cfg.obs_in):
+        return
+    if cfg.sees:
+        px = f"3·{cfg.image_height}·{cfg.image_width}"
+        raise ValueError(f"this CVAE sees: it needs observations that see, each step the state ({cfg.obs_dim} "
+                         f"values) then a {cfg.image_height}x{cfg.image_width} camera frame ({px} pixels), "
+                         f"{cfg.obs_in} values a step, (B, {cfg.obs_horizon}, {cfg.obs_in}); got "
+                         f"{tuple(obs.shape)} (train with --image CAMERA, or evaluate it bare on its task, "
+                         f"which renders the frames)")
+    what = "the state vector only" if not cfg.points else f"a cloud of {cfg.points} points"
+    raise ValueError(f"this CVAE reads {what}: (B, {cfg.obs_horizon}, {cfg.obs_in}) observations; got "
+                     f"{tuple(obs.shape)}" + (" (an observation that sees? fit one with "
+                                               "`bridger fit-source --image CAMERA`)"
+                                               if obs.dim() == 3 and obs.shape[-1] > cfg.obs_in else ""))
+
+
 def _decoder_noise(out: Tensor, sigma: float, generator) -> Tensor:
     """out + sigma·ξ, ξ ~ N(0, I) from `generator` (nothing drawn for sigma = 0)."""
     if sigma > 0:
@@ -205,14 +296,20 @@ def fit_cvae(dataset: WindowDataset, cfg: CvaeTrainConfig = CvaeTrainConfig(),
     """Fit a CVAE to the dataset's normalised windows; returns it in eval mode.
 
     model_cfg defaults to the dataset's dims and horizons with `model_kwargs` (latent_dim,
-    hidden, depth). `progress(step, row)` is called every log_every steps and at the last,
-    row = {"step", "loss", "recon", "kl", "lr"}; the rows are kept in `model.history`.
-    All randomness flows from cfg.seed.
+    hidden, depth; image_height and image_width for windows whose observations see, packed:
+    obs_dim is then the state's, the observation's width less the frame's 3·h·w pixels).
+    `progress(step, row)` is called every log_every steps and at the last, row = {"step",
+    "loss", "recon", "kl", "lr"}; the rows are kept in `model.history`. All randomness flows
+    from cfg.seed (the training crops too: torch's global RNG is seeded with it).
     """
     item = dataset[0]
     spec = dataset.spec
     if model_cfg is None:
-        model_cfg = CvaeConfig(obs_dim=item["obs"].shape[-1], action_dim=item["action"].shape[-1],
+        pixels = 3 * model_kwargs.get("image_height", 0) * model_kwargs.get("image_width", 0)
+        if item["obs"].shape[-1] <= pixels:
+            raise ValueError(f"cvae: observations of {item['obs'].shape[-1]} values cannot hold a state and a "
+                             f"{model_kwargs.get('image_height')}x{model_kwargs.get('image_width')} frame")
+        model_cfg = CvaeConfig(obs_dim=item["obs"].shape[-1] - pixels, action_dim=item["action"].shape[-1],
                                obs_horizon=spec.obs_horizon, pred_horizon=spec.pred_horizon,
                                **model_kwargs)
     device = resolve_device(device)
@@ -254,7 +351,10 @@ def reconstruction_error(model: Cvae, dataset: WindowDataset, n: int = 1024,
     idx = np.arange(min(n, len(dataset)))
     batch = dataset[idx]
     obs, action = batch["obs"].to(device), batch["action"].to(device)
-    draws = torch.stack([model.sample(obs, generator) for _ in range(8)], 1)  # (B, 8, H, A)
+    feats = model.features(obs)       # once (a CNN's or a PointNet's); the draws as model.sample makes them
+    draws = torch.stack([model._decode(torch.randn((obs.shape[0], model.cfg.latent_dim), device=obs.device,
+                                                   dtype=obs.dtype, generator=generator), feats)
+                         for _ in range(8)], 1)                                  # (B, 8, H, A)
     err = (draws - action[:, None]).pow(2).mean((2, 3))                      # (B, 8)
     return float(err.min(1).values.mean())
 
@@ -303,6 +403,7 @@ def load_cvae(folder: str | Path, device: str | torch.device | None = "cpu") -> 
         if config.get("kind") != "cvae":
             raise ValueError(f"kind is {config.get('kind')!r}, expected 'cvae'")
         cfg = CvaeConfig(**config["model"])
+        image = _image_of(config, cfg)
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"{folder / CONFIG_FILE}: not a valid CVAE config ({exc})") from None
     try:
@@ -318,7 +419,26 @@ def load_cvae(folder: str | Path, device: str | torch.device | None = "cpu") -> 
         normalizer = Normalizer.load(folder / NORMALIZER_FILE)
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"{folder / NORMALIZER_FILE}: not a valid normaliser ({exc})") from None
+    if (normalizer.obs.low.shape[0], normalizer.action.low.shape[0]) != (cfg.obs_in, cfg.action_dim):
+        raise CheckpointError(f"{folder / NORMALIZER_FILE}: obs/action dims {normalizer.obs.low.shape[0]}/"
+                              f"{normalizer.action.low.shape[0]}, the model's are {cfg.obs_in}/{cfg.action_dim}"
+                              + (f" (the state's {cfg.obs_dim} and the frame's pixels)" if image else ""))
     return LoadedCvae(model.to(resolve_device(device)).eval(), normalizer, config, folder)
+
+
+def _image_of(config: dict, cfg: CvaeConfig):
+    """The run's ImageSpec (config.json "image") for a CVAE that sees, else None; ValueError
+    where the two disagree."""
+    from pipeline.envs.image_obs import ImageSpec  # noqa: PLC0415
+
+    image = ImageSpec.from_dict(config.get("image"))
+    if cfg.sees != (image is not None):
+        raise ValueError("'image' (the camera it reads) is missing for a model that sees" if cfg.sees
+                         else "'image' is given for a model that reads the state alone")
+    if image is not None and (image.height, image.width) != (cfg.image_height, cfg.image_width):
+        raise ValueError(f"'image' is {image.height}x{image.width}, the model's frames "
+                         f"{cfg.image_height}x{cfg.image_width}")
+    return image
 
 
 # --- the source ----------------------------------------------------------------------------
@@ -330,13 +450,24 @@ def _same(a: Normalizer, b: Normalizer) -> bool:
 
 class CvaeSource:
     """π0 = a fitted CVAE. When the run was normalised with other statistics than the
-    context's (another dataset of the same task), obs and actions pass through raw units."""
+    context's (another dataset of the same task), obs and actions pass through raw units.
+
+    A CVAE that sees takes packed observations (the state then the frame): `accepts_image_obs`
+    (bridger train --image) and `sees` = (camera, height, width), the frame a bare evaluation
+    must render and pack (stages/evaluate.py). Its normaliser is then the image normaliser
+    (pixels [0, 255] -> [-1, 1]), so a context's (the image normaliser of another dataset's
+    state statistics, or the identity a bare evaluation without --dataset uses, which passes
+    raw pixels) converts through raw units the same way. Given observations without the frame
+    it raises a ValueError that says so."""
 
     def __init__(self, run: LoadedCvae, ctx: SourceContext, ref: str = "cvae", decoder_noise: float = 0.0):
         self.ref, self.model, self.decoder_noise = ref, run.model, float(decoder_noise)
         self.run_normalizer, self.ctx_normalizer = run.normalizer, ctx.normalizer
         self.inputs = {"weights": Path(run.folder) / WEIGHTS_FILE}     # what its samples depend on
         self.renormalize = not _same(run.normalizer, ctx.normalizer)
+        image = _image_of(run.config, run.model.cfg)
+        self.sees = None if image is None else (image.camera, image.height, image.width)
+        self.accepts_image_obs = image is not None
 
     def sample(self, obs: Tensor, generator: torch.Generator | None = None) -> Tensor:
         """obs (B, To, O) normalised -> (B, H, A) normalised, on obs's device and dtype."""
@@ -350,6 +481,7 @@ class CvaeSource:
 
     def _in_run_units(self, obs: Tensor, action: Tensor | None, fn) -> Tensor:
         """fn(obs, action) in the CVAE run's normalisation; its chunk back in the context's."""
+        check_obs_width(obs, self.model.cfg)     # before any normaliser meets another width
         if next(self.model.parameters()).device != obs.device:
             self.model.to(obs.device)
         x, y = obs.float(), None if action is None else action.float()
@@ -403,12 +535,16 @@ def make_cvae_source(arg: str, ctx: SourceContext) -> CvaeSource:
 
 
 def fit_source_run(cfg, data: WindowDataset, meta: dict, spec, device: torch.device,
-                   progress: Callable[[int, dict], None] | None = None, **model_kwargs):
+                   progress: Callable[[int, dict], None] | None = None, image=None, **model_kwargs):
     """The "cvae" kind's fit (stages/fit_source.py, pipeline/sources/kinds.py): a CVAE fitted
     to `data` as the fit-source config `cfg` says (steps, batch_size, lr, beta, seed,
-    latent_dim, hidden, depth). Returns (save, figures): save(folder) writes the run's files."""
+    latent_dim, hidden, depth). `image` (an ImageSpec; fit-source --image): `data`'s
+    observations are packed with that camera's frames, and the CVAE sees them; its config.json
+    records "image". Returns (save, figures): save(folder) writes the run's files."""
     from pipeline.nets import count_params  # noqa: PLC0415
 
+    if image is not None:
+        model_kwargs = {**model_kwargs, "image_height": image.height, "image_width": image.width}
     train = CvaeTrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, beta=cfg.beta,
                             seed=cfg.seed, warmup_steps=min(100, max(1, cfg.steps // 10)))
     model = fit_cvae(data, train, device=device, progress=progress,
@@ -423,5 +559,6 @@ def fit_source_run(cfg, data: WindowDataset, meta: dict, spec, device: torch.dev
     def save(folder) -> None:
         save_cvae(folder, model, data.normalizer, {
             "task": meta.get("task"), "env_id": meta.get("env_id"), "dataset": meta.get("name"),
-            "window": asdict(spec), "train": asdict(train), "history": model.history})
+            "window": asdict(spec), "train": asdict(train), "history": model.history,
+            **({"image": image.to_dict()} if image is not None else {})})
     return save, figures

@@ -22,7 +22,20 @@ from pipeline.sources.ref import split_ref  # noqa: F401  (the suffixes' parser,
 
 
 
-class NoisySource:
+class _Wrapper:
+    """A degradation sees what its base sees: it takes the observations its base takes
+    (`accepts_image_obs`: packed ones that see) and needs the frame its base needs (`sees`)."""
+
+    @property
+    def accepts_image_obs(self) -> bool:
+        return bool(getattr(self.base, "accepts_image_obs", False))
+
+    @property
+    def sees(self):
+        return getattr(self.base, "sees", None)
+
+
+class NoisySource(_Wrapper):
     """a0 + sigma * xi: the base source blurred in normalised space."""
 
     def __init__(self, base: Source, sigma: float, ref: str):
@@ -41,7 +54,7 @@ class NoisySource:
         return a0 + self.sigma * torch.randn(a0.shape, device=a0.device, dtype=a0.dtype, generator=generator)
 
 
-class BlendSource:
+class BlendSource(_Wrapper):
     """Per sample: the Gaussian source with probability p, else the base source."""
 
     def __init__(self, base: Source, p: float, ctx: SourceContext, ref: str):
