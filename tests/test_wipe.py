@@ -195,3 +195,32 @@ def test_a_policy_that_sees_end_to_end(workdirs):
 def test_frame_of_refuses_an_observation_without_a_frame():
     with pytest.raises(ValueError, match="top camera's square frame"):
         frame_of(np.zeros(6 + 10))
+
+
+def test_tiny_wipe_demo_sees_and_reports_the_cleaned_fraction(workdirs):
+    """`bridger demo --setting wipe --budget tiny`: the scripted wiping episodes with the top
+    camera's frames, every model (and the CVAE) seeing them, the cells the cleaned fraction
+    computed from the episodes, the paper's Table IV beside, the roughness table, a recording."""
+    import re
+    ds, runs = workdirs
+    out = runs / "wipe"
+    res = invoke("demo", "--setting", "wipe", "--budget", "tiny", "--out", out)
+    assert res.exit_code == 0, res.output
+    table = (out / "report" / "table.md").read_text()
+    assert "## wipe (cleaned fraction)" in table and "(paper 0.46 ± 0.42)" in table
+    report = (out / "report.md").read_text()
+    assert "## Trajectory roughness" in report and "(paper, K = 5: 0.34 ± 0.02)" in report
+    meta = json.loads((ds / "demo-wipe-tiny" / "meta.json").read_text())
+    assert meta["cameras"]["top"]["height"] == 48 and meta["task"] == "wipe"
+    for name in ("bridger-power-cvae", "bridger-power-heuristic", "bridger-power-gaussian", "residual-cvae", "ddim"):
+        conf = json.loads((runs / f"demo-wipe-tiny-{name}" / "config.json").read_text())
+        assert conf["image"]["camera"] == "top" and conf["net"]["kind"] == "image", name
+    cvae = json.loads((runs / "demo-wipe-tiny-cvae" / "config.json").read_text())
+    assert cvae["image"]["camera"] == "top"
+    ddim = pl.read_parquet(runs / "demo-wipe-tiny-ddim" / "eval" / "episodes.parquet")
+    row = next(line for line in table.splitlines() if line.startswith("| k=5 |"))
+    header = next(line for line in table.splitlines() if line.startswith("| K |")).split("|")[2:-1]
+    value = row.split("|")[2:-1][[h.strip() for h in header].index("DDIM")]
+    mean = float(re.match(r"\s*([\d.]+)", value).group(1))
+    assert mean == pytest.approx(ddim.filter(pl.col("steps") == 5)["subtasks"].mean() / 16, abs=0.005)
+    assert (runs / "demo-wipe-tiny-bridger-power-cvae-rerun" / "rollouts.rrd").stat().st_size > 0
