@@ -224,3 +224,33 @@ def test_tiny_wipe_demo_sees_and_reports_the_cleaned_fraction(workdirs):
     mean = float(re.match(r"\s*([\d.]+)", value).group(1))
     assert mean == pytest.approx(ddim.filter(pl.col("steps") == 5)["subtasks"].mean() / 16, abs=0.005)
     assert (runs / "demo-wipe-tiny-bridger-power-cvae-rerun" / "rollouts.rrd").stat().st_size > 0
+
+
+def test_the_heuristic_follows_the_centre_reference_and_ignores_the_image():
+    import torch
+    from pipeline.data.normalize import MinMax, Normalizer
+    from pipeline.sources.base import SourceContext
+    from pipeline.sources.wipe_heuristic import TRAVEL, WIPE, WipeHeuristicSource, _path
+    from pipeline.sources.registry import make_source
+
+    state = Normalizer(MinMax(np.full(6, -1.0), np.ones(6)), MinMax(-np.ones(3), np.ones(3)))
+    ctx = SourceContext("wipe", 6, 3, 2, 16, state)
+    src = make_source("heuristic:0", ctx)
+    assert isinstance(src, WipeHeuristicSource) and src.ref == "heuristic:0"
+    pts, s = _path()
+    plan = W.target_of(src.plan(pts[1][None]))[0]              # on the path at the pressing point
+    steps = np.linalg.norm(np.diff(np.vstack([pts[1], plan]), axis=0), axis=1)
+    np.testing.assert_allclose(steps[:8], WIPE, atol=1e-9)      # along the path at the wiping speed
+    far = np.array([0.25, -0.25, 0.10])                          # far away: straight at the path's start
+    plan = W.target_of(src.plan(far[None]))[0]
+    np.testing.assert_allclose(np.linalg.norm(plan[0] - far), TRAVEL, atol=1e-9)
+    np.testing.assert_allclose(np.cross(plan[3] - far, pts[0] - far), 0, atol=1e-9)
+    # the same chunk from an observation that sees, whatever the frame
+    spec = ImageSpec("top", 8, 8)
+    packed = SourceContext("wipe", 6, 3, 2, 16, image_normalizer(state, spec))
+    src2 = make_source("heuristic:0", packed)
+    obs = torch.tensor(np.array([[[*far, 0, 0, 0]] * 2]))
+    frames = [np.zeros((8, 8, 3), np.uint8), np.full((8, 8, 3), 200, np.uint8)]
+    outs = [src2.sample(packed.normalizer.obs.normalize(torch.tensor(spec.pack(obs.numpy(), np.stack([f, f])[None]))))
+            for f in frames]
+    assert torch.equal(outs[0], outs[1]) and torch.equal(outs[0], src.sample(obs))

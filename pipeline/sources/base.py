@@ -55,3 +55,21 @@ class GaussianSource:
 def make_gaussian_source(arg: str, ctx: SourceContext) -> GaussianSource:
     """The "gaussian" kind's factory (pipeline/sources/kinds.py)."""
     return GaussianSource(ctx)
+
+
+def plan_chunk(plan, ctx: SourceContext, noise: float, generator, like):
+    """A hand-written source's plan as its sample: `plan` (B, H, A) env actions in [-1, 1], whose
+    entry 0 is the action for the current step, aligned with the training windows (entry
+    obs_horizon − 1 is the current step, the entries before it repeat the first), plus
+    N(0, noise²) drawn with `generator`, clamped to the box and normalised; on `like`'s device
+    and dtype. The heuristics' shared tail (pipeline/sources/heuristic.py, wipe_heuristic.py)."""
+    import numpy as np  # noqa: PLC0415
+    import torch  # noqa: PLC0415
+
+    past = ctx.obs_horizon - 1
+    plan = np.concatenate([np.repeat(plan[:, :1], past, axis=1), plan[:, :ctx.pred_horizon - past]], axis=1)
+    act = torch.as_tensor(plan, dtype=torch.float64)
+    if noise > 0:
+        act = act + noise * torch.randn(act.shape, generator=generator, dtype=torch.float64)
+    act = act.clamp(-1.0, 1.0)
+    return ctx.normalizer.action.normalize(act).to(device=like.device, dtype=like.dtype)

@@ -37,7 +37,7 @@ from torch import Tensor
 
 from pipeline.envs.registry import TASKS, tasks_with
 from pipeline.sources import _adroit as A
-from pipeline.sources.base import SourceContext
+from pipeline.sources.base import SourceContext, plan_chunk
 
 DEFAULT_NOISE = 0.05
 
@@ -207,14 +207,7 @@ class HeuristicSource:
         """obs (B, obs_horizon, obs_dim) normalised -> (B, pred_horizon, action_dim) normalised."""
         raw = self.ctx.normalizer.obs.unnormalize(obs[:, -1].detach().to("cpu", torch.float64)).numpy()
         plan = self.plan(raw)  # (B, H, A): plan[:, 0] is the action for the current step
-        past = self.ctx.obs_horizon - 1  # chunks are aligned with the training windows: entry
-        # obs_horizon − 1 is the current step, the entries before it are past (repeat the first)
-        plan = np.concatenate([np.repeat(plan[:, :1], past, axis=1), plan[:, :self.H - past]], axis=1)
-        act = torch.as_tensor(plan, dtype=torch.float64)
-        if self.noise > 0:
-            act = act + self.noise * torch.randn(act.shape, generator=generator, dtype=torch.float64)
-        act = act.clamp(-1.0, 1.0)
-        return self.ctx.normalizer.action.normalize(act).to(device=obs.device, dtype=obs.dtype)
+        return plan_chunk(plan, self.ctx, self.noise, generator, obs)
 
 
 def _no_heuristic(task, known) -> ValueError:

@@ -25,7 +25,7 @@ import torch
 from torch import Tensor
 
 from pipeline.envs import wipe as W
-from pipeline.sources.base import SourceContext
+from pipeline.sources.base import SourceContext, plan_chunk
 from pipeline.sources.wipe_scripted import waypoints
 
 DEFAULT_NOISE = 0.05
@@ -96,14 +96,7 @@ class WipeHeuristicSource:
         from pipeline.data.normalize import MinMax  # noqa: PLC0415
 
         raw = MinMax(low, high).unnormalize(obs[:, -1, :state_dim].detach().to("cpu", torch.float64)).numpy()
-        plan = self.plan(raw[:, :3])
-        past = self.ctx.obs_horizon - 1          # entry obs_horizon − 1 is the current step
-        plan = np.concatenate([np.repeat(plan[:, :1], past, axis=1), plan[:, :self.H - past]], axis=1)
-        act = torch.as_tensor(plan, dtype=torch.float64)
-        if self.noise > 0:
-            act = act + self.noise * torch.randn(act.shape, generator=generator, dtype=torch.float64)
-        act = act.clamp(-1.0, 1.0)
-        return self.ctx.normalizer.action.normalize(act).to(device=obs.device, dtype=obs.dtype)
+        return plan_chunk(self.plan(raw[:, :3]), self.ctx, self.noise, generator, obs)
 
 
 def make(ctx: SourceContext, noise: float = DEFAULT_NOISE) -> WipeHeuristicSource:
