@@ -254,3 +254,20 @@ def test_the_heuristic_follows_the_centre_reference_and_ignores_the_image():
     outs = [src2.sample(packed.normalizer.obs.normalize(torch.tensor(spec.pack(obs.numpy(), np.stack([f, f])[None]))))
             for f in frames]
     assert torch.equal(outs[0], outs[1]) and torch.equal(outs[0], src.sample(obs))
+
+
+def test_a_policy_that_sees_on_the_door_camera_dataset(workdirs):
+    """--image works on any dataset with frames: the door's vil_camera, rendered live in evaluation."""
+    ds, runs = workdirs
+    res = invoke("ingest", "rollout:adroit-door", "--name", "door-cam", "--policy", "scripted", "--episodes", "1",
+                 "--camera", "vil_camera", "--camera-size", "32x32")
+    assert res.exit_code == 0, res.output
+    res = invoke("train", "door-cam", "--method", "ddim", "--image", "vil_camera", "--hidden", "32", "--depth", "1",
+                 "--steps", "2", "--batch-size", "8", "--lr", "1e-3", "--warmup-steps", "1", "--out", "door-seeing")
+    assert res.exit_code == 0, res.output
+    conf = json.loads((runs / "door-seeing" / "config.json").read_text())
+    assert conf["image"] == {"camera": "vil_camera", "height": 32, "width": 32}
+    assert conf["net"]["cond_dim"] == 2 * (39 + 3 * 32 * 32)
+    res = invoke("evaluate", "door-seeing", "--steps", "1", "--episodes", "1", "--seeds", "0")
+    assert res.exit_code == 0, res.output
+    assert pl.read_parquet(runs / "door-seeing" / "eval" / "episodes.parquet")["length"].to_list() == [200]
