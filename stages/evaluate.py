@@ -132,8 +132,9 @@ def resolve(cfg: EvalConfig, device: torch.device) -> Target:
                          f"(kinds: {', '.join(sorted(SOURCE_KINDS))})")
     task = _task(cfg.task)
     given = (cfg.obs_horizon, cfg.pred_horizon, cfg.action_horizon)
-    if source_kind(cfg.target) == "scripted":   # a closed-loop expert steps once a call: 1 / 1 / 1 unless told
-        given = tuple(1 if g is None else g for g in given)
+    own = SOURCE_KINDS[source_kind(cfg.target)].window if source_kind(cfg.target) in SOURCE_KINDS else None
+    if own is not None:           # the kind's own window (the scripted experts': 1 / 1 / 1) unless told
+        given = tuple(d if g is None else g for g, d in zip(given, own))
     window = resolve_window(task.name, given)
     meta, inputs, dataset = None, {}, None
     if cfg.dataset:

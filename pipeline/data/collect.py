@@ -36,6 +36,7 @@ def rollout_episode(env, task: Task, policy: Policy, sigma: np.ndarray, rng: np.
     eye = None
     if sees is not None:
         from pipeline.envs.camera import Camera  # noqa: PLC0415
+        from pipeline.envs.camera import decode_image  # noqa: PLC0415
         from pipeline.envs.image_obs import ImageSpec, jpeg_round_trip  # noqa: PLC0415
 
         spec = ImageSpec(*sees)
@@ -48,9 +49,9 @@ def rollout_episode(env, task: Task, policy: Policy, sigma: np.ndarray, rng: np.
                 frame = camera.frame()
                 frames.append(encode_jpeg(frame, camera.quality))
             seen = np.asarray(obs)
-            if eye is not None:
-                look = frame if eye is camera else eye.frame()
-                seen = spec.pack(seen, jpeg_round_trip(look, JPEG_QUALITY))
+            if eye is not None:       # the frame as the dataset stores it: decoded from its JPEG
+                seen = spec.pack(seen, decode_image(frames[-1]) if eye is camera
+                                 else jpeg_round_trip(eye.frame(), JPEG_QUALITY))
             mean = np.asarray(policy(seen[None]))[0]
             action = np.clip(mean + sigma * rng.standard_normal(mean.shape), low, high)
             next_obs, reward, terminated, truncated, info = env.step(action.astype(env.action_space.dtype))

@@ -29,6 +29,8 @@ class SourceKind:
     order: int = 5                  # where its columns sort in a report
     fit: str | Callable | None = None   # fit-source --kind NAME: (FitRequest) -> FittedSource
     needs_fit_ref: str | None = None    # fit-source --kind NAME of an unfitted kind: the ref to name instead
+    window: tuple[int, int, int] | None = None  # the bare source's default (obs, pred, action) horizons
+    #                                              where they are not the task's (None: the task's)
 
     @property
     def usage(self) -> str:
@@ -76,7 +78,8 @@ for _kind in (
                optional_arg="NOISE", label="Heuristic", order=1),
     SourceKind("grasp-heuristic", "pipeline.sources.grasp:make_grasp_heuristic", "the grasp heuristic"),
     SourceKind("scripted", "pipeline.sources.scripted_source:make_scripted_source",
-               "the task's scripted expert (door, Kitchen)"),
+               "the task's scripted expert (door, Kitchen, wipe)",
+               window=(1, 1, 1)),    # a closed-loop expert steps once a call: evaluated one step a chunk
 ):
     register_source(_kind)
 
