@@ -110,6 +110,8 @@ def datasize(
     budget: str = typer.Option(default_of(DataSizeConfig, "budget"), help="the door-human setting's budget: tiny | default | paper"),
     sizes: str = typer.Option(comma_list(default_of(DataSizeConfig, "sizes")), help="data sizes, comma list"),
     steps: int = typer.Option(default_of(DataSizeConfig, "steps"), help="the K of the figure"),
+    train_seeds: Optional[str] = typer.Option(None, help="train every model once per seed, comma list; cells pool "
+                                                         "the runs [default: the budget's: 0,1,2 for default]"),
     device: str = typer.Option(default_of(DataSizeConfig, "device"), help="auto | cpu | cuda | cuda:N"),
     threads: int = typer.Option(default_of(DataSizeConfig, "threads"), help="torch CPU threads for fitting and training"),
     workers: Optional[int] = typer.Option(None, help="stages side by side [default: one per core]"),
@@ -121,6 +123,7 @@ def datasize(
     from stages import datasize as stage  # noqa: PLC0415
 
     cfg = stage.DataSizeConfig(demos=demos, out=out, budget=budget, steps=steps, device=device, threads=threads,
+                               train_seeds=None if train_seeds is None else _ints("--train-seeds", train_seeds),
                                workers=workers, overwrite=overwrite, executor=executor,
                                sizes=tuple(s.strip() for s in sizes.split(",") if s.strip()))
     with _progress() as (start, bar_console):

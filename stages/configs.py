@@ -202,6 +202,7 @@ class DataSizeConfig:
     budget: str = "default"                 # the door-human setting's budget (tiny for a try)
     sizes: tuple[str, ...] = tuple(DATA_SIZES)
     steps: int = 80                         # the K of the figure
+    train_seeds: tuple[int, ...] | None = None  # every model trained once per seed (None: the budget's)
     device: str = "auto"
     threads: int | None = 1
     workers: int | None = None

@@ -7,14 +7,14 @@ size", door, k = 80): the door-human setting's BRIDGeR (CVAE and heuristic, Powe
 
 Each size is one `bridger demo --setting door-human --data-size SIZE` run (stages/demo.py),
 written beside the report as OUT-SIZE/ and skipped when current; this stage gathers their
-cells into report.md (ours and the paper's, mean ± std over seeds), datasize.json and
-datasize.png.
+cells into report.md (ours as rate ± standard error, the spread between training runs
+included, and the paper's mean ± std over seeds), datasize.json and datasize.png.
 """
 from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
 from pipeline.analysis.datasize_report import COLUMNS, PAPER_DOOR_K80, plot, report
@@ -65,6 +65,7 @@ def _run(cfg: DataSizeConfig, out: Path, log: Log, start: Start | None) -> Path:
         log(f"== data size {size}: {DATA_SIZES[size]} windows")
         dcfg = demo_stage.DemoConfig(out=str(out.parent / f"{out.name}-{size}"), budget=cfg.budget,
                                      setting="door-human", demos=cfg.demos, data_size=size, steps=(cfg.steps,),
+                                     train_seeds=cfg.train_seeds,
                                      models=MODELS, device=cfg.device, threads=cfg.threads, workers=cfg.workers,
                                      executor=cfg.executor, overwrite=cfg.overwrite)
         res = demo_stage.run(dcfg, log=log, start=start)
@@ -82,6 +83,8 @@ def _run(cfg: DataSizeConfig, out: Path, log: Log, start: Start | None) -> Path:
             paper = PAPER_DOOR_K80[size].get(col)
             rows.append({"method": col[0], "source": col[1], "size": size, "windows": DATA_SIZES[size],
                          "mean": None if c is None else c["seed_mean"], "std": None if c is None else c["seed_std"],
+                         "rate": None if c is None else c["rate"], "se": None if c is None else c["se"],
+                         "runs": None if c is None else c.get("runs", 1),
                          "successes": None if c is None else c["successes"],
                          "episodes": None if c is None else c["episodes"],
                          "paper_mean": paper[0] if paper else None, "paper_std": paper[1] if paper else None})

@@ -233,9 +233,10 @@ def test_datasize_trains_on_the_asked_windows_and_reports_beside_the_paper(share
     out = runs / "ds"
     res = CliRunner().invoke(load_commands(), ["datasize", "--demos", str(shared_data / "adroit" / "door-v0_demos.pickle"),
                                                "--budget", "tiny", "--sizes", "small", "--steps", "2",
-                                               "--out", str(out)])
+                                               "--train-seeds", "0,1", "--out", str(out)])
     assert res.exit_code == 0, res.output
     for run in ("demo-door-human-tiny-small-cvae", "demo-door-human-tiny-small-ddim",
+                "demo-door-human-tiny-small-ddim-t1",          # --train-seeds 0,1: a second run per model
                 "demo-door-human-tiny-small-bridger-power-heuristic", "demo-door-human-tiny-small-residual-cvae"):
         manifest = json.loads((runs / run / "manifest.json").read_text())
         assert manifest["config"]["windows"] == 1250 and manifest["figures"]["windows"] == 1250, run
@@ -244,13 +245,14 @@ def test_datasize_trains_on_the_asked_windows_and_reports_beside_the_paper(share
     stats = json.loads((runs / "ds-small" / "stats.json").read_text())
     for row in data["rows"]:
         cell = next(c for c in stats["cells"] if (c["method"], c["source"], c["K"]) == (row["method"], row["source"], 2))
-        assert row["mean"] == cell["seed_mean"] and row["episodes"] == cell["episodes"] == 2
+        assert row["mean"] == cell["seed_mean"] and row["episodes"] == cell["episodes"] == 4   # 2 runs x 2
+        assert (row["rate"], row["se"]) == (cell["rate"], cell["se"]) and row["runs"] == cell["runs"] == 2
         assert (row["paper_mean"], row["paper_std"]) == PAPER_DOOR_K80["small"][(row["method"], row["source"])]
     report = (out / "report.md").read_text()
-    assert "(paper 0.14 ± 0.14)" in report and (out / "datasize.png").stat().st_size > 0
+    assert "(paper 0.14 ± 0.14)" in report and "2 runs]" in report and (out / "datasize.png").stat().st_size > 0
     again = CliRunner().invoke(load_commands(), ["datasize", "--demos", str(shared_data / "adroit" / "door-v0_demos.pickle"),
                                                  "--budget", "tiny", "--sizes", "small", "--steps", "2",
-                                                 "--out", str(out)])
+                                                 "--train-seeds", "0,1", "--out", str(out)])
     assert again.exit_code == 0 and "is current, skipped" in again.output
 
 

@@ -32,16 +32,19 @@ def report(rows: list[dict], sizes, k: int, budget: str, folders: dict) -> str:
     sizes = list(sizes)
     head = "| column | " + " | ".join(f"{s} ({DATA_SIZES[s]:,} windows)" for s in sizes) + " |"
     lines = [f"# Success against training data size: door, K = {k} ({budget} budget)", "",
-             "Mean ± std over evaluation seeds of the per-seed success rate; the paper's number (its "
-             "appendix tables, 3 seeds × 100 episodes) in parentheses.", "", head,
+             "Success rate ± standard error over every episode of the cell, the spread between training "
+             "runs included (the larger of s/√R and √(p(1 − p)/n), for R runs whose rates have sample std s, n episodes), "
+             "[successes / episodes] and the training runs pooled; the paper's number (mean ± std, "
+             "its appendix tables, 3 seeds × 100 episodes) in parentheses.", "", head,
              "|---|" + "---|" * len(sizes)]
     for col in COLUMNS:
         cells = []
         for s in sizes:
             r = next(r for r in rows if (r["method"], r["source"], r["size"]) == (*col, s))
             paper = "" if r["paper_mean"] is None else f" (paper {_fmt(r['paper_mean'], r['paper_std'])})"
-            n = "" if r["successes"] is None else f" [{r['successes']}/{r['episodes']}]"
-            cells.append(_fmt(r["mean"], r["std"]) + n + paper)
+            n = "" if r["successes"] is None else f" [{r['successes']}/{r['episodes']}, {r['runs']} run" \
+                + ("s" if r["runs"] != 1 else "") + "]"
+            cells.append(_fmt(r["rate"], r["se"]) + n + paper)
         label = column_label((col[0], col[1], "power3" if get_method(col[0]).interpolates else ""))
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     lines += ["", "![success against data size](datasize.png)", "",
@@ -51,7 +54,7 @@ def report(rows: list[dict], sizes, k: int, budget: str, folders: dict) -> str:
 
 
 def plot(rows: list[dict], sizes, k: int, path: Path) -> None:
-    """datasize.png: success at K against training windows, ours solid, the paper's dashed."""
+    """datasize.png: success at K against training windows, ours solid (± standard error), the paper's dashed."""
     import matplotlib  # noqa: PLC0415
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt  # noqa: PLC0415
@@ -60,9 +63,9 @@ def plot(rows: list[dict], sizes, k: int, path: Path) -> None:
     for i, col in enumerate(COLUMNS):
         mine = [r for r in rows if (r["method"], r["source"]) == col]
         label = column_label((col[0], col[1], "power3" if get_method(col[0]).interpolates else ""))
-        xs = [r["windows"] for r in mine if r["mean"] is not None]
-        ys = [r["mean"] for r in mine if r["mean"] is not None]
-        es = [r["std"] for r in mine if r["mean"] is not None]
+        xs = [r["windows"] for r in mine if r["rate"] is not None]
+        ys = [r["rate"] for r in mine if r["rate"] is not None]
+        es = [r["se"] for r in mine if r["rate"] is not None]       # the standard error, training spread included
         ax.errorbar(xs, ys, yerr=es, marker="o", capsize=3, color=f"C{i}", label=label)
         px = [r["windows"] for r in mine if r["paper_mean"] is not None]
         py = [r["paper_mean"] for r in mine if r["paper_mean"] is not None]
