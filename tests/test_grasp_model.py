@@ -111,7 +111,7 @@ def test_pointnet_net_follows_the_common_interface():
         build_net("pointnet", action_dim=6, horizon=1, cond_dim=61)
 
 
-def test_pointnet_sampling_cache_matches_the_plain_forward():
+def test_pointnet_sampling_cache_matches_the_plain_forward_until_cond_or_weights_change():
     torch.manual_seed(0)
     net = build_net("pointnet", action_dim=6, horizon=1, cond_dim=3 * 20, hidden=16, depth=1,
                     point_widths=(8,), embed_dim=8, heads=("eps",)).eval()
@@ -128,6 +128,19 @@ def test_pointnet_sampling_cache_matches_the_plain_forward():
         before = net(x, t, cond)["eps"]
         cond.mul_(2.0)                                  # modified in place: re-encoded
         assert not torch.allclose(net(x, t, cond)["eps"], before)
+        f1 = net.encode(cond)
+        assert net.encode(cond) is f1                   # same tensor, same weights: reused
+        next(net.encoder.parameters()).add_(0.5)        # an optimiser / EMA step on the encoder
+        f2 = net.encode(cond)
+        assert f2 is not f1 and not torch.equal(f2, f1)
+        torch.testing.assert_close(f2, net.encoder(cond.reshape(4, -1, 3)), rtol=1e-5, atol=1e-6)
+    with torch.inference_mode():                        # the rollout loop's mode: no tensor versions
+        c = clouds[1].clone()
+        g1 = net.encode(c)
+        assert net.encode(c) is g1
+        c[0, 0] += 1.0                                  # in place: compared with the kept copy
+        g2 = net.encode(c)
+        assert g2 is not g1 and not torch.equal(g2[0], g1[0]) and torch.equal(g2[1:], g1[1:])
 
 
 # --- sources -----------------------------------------------------------------------------------------

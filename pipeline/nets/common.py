@@ -79,3 +79,35 @@ def split_heads(out: Tensor, heads: tuple[str, ...]) -> dict[str, Tensor]:
     """(B, H, len(heads)·A) -> {head: (B, H, A)}, in the order the heads were given."""
     parts = out.chunk(len(heads), dim=-1)
     return {name: part.contiguous() for name, part in zip(heads, parts)}
+
+
+class FeatureCache:
+    """The encoding of the last observation tensor a net saw while sampling (eval mode, no
+    grad), where the sampler calls the net K times with the same cond.
+
+    An entry is found again only for the same tensor object, unmodified since (the same
+    `_version`; an inference tensor has none, so its values are compared with a kept copy),
+    and the same encoder weights (each parameter's storage and version: any optimiser or EMA
+    step, load_state_dict or move changes them). The entry holds cond, so its storage cannot
+    be reused by another tensor while it is kept."""
+
+    def __init__(self):
+        self._entry = None
+
+    @staticmethod
+    def weights_key(module: nn.Module) -> tuple:
+        return tuple((p.data_ptr(), None if p.is_inference() else p._version) for p in module.parameters())
+
+    def get(self, cond: Tensor, weights: tuple) -> Tensor | None:
+        e = self._entry
+        if e is None or e[0] is not cond or e[2] != weights:
+            return None
+        if cond.is_inference():
+            return e[4] if (e[1] is None and torch.equal(e[3], cond)) else None
+        return e[4] if e[1] == cond._version else None
+
+    def put(self, cond: Tensor, weights: tuple, out: Tensor) -> Tensor:
+        inference = cond.is_inference()
+        self._entry = (cond, None if inference else cond._version, weights,
+                       cond.clone() if inference else None, out)
+        return out

@@ -47,7 +47,7 @@ import torch
 import torch.nn as nn
 from torch import Tensor
 
-from .common import ACTIVATIONS, as_heads
+from .common import ACTIVATIONS, FeatureCache, as_heads
 from .mlp import MLPConfig, MLPNet
 
 
@@ -264,10 +264,6 @@ class ImageMLPNet(nn.Module):
         emb = self.encoder(images).reshape(B, cfg.obs_horizon, cfg.embed_dim)
         return torch.cat([emb, state], dim=-1).reshape(B, cfg.feature_dim)
 
-    def _weights_key(self) -> tuple:
-        """Changes with any in-place update (optimiser, EMA, load_state_dict) or move of the weights."""
-        return tuple((p.data_ptr(), None if p.is_inference() else p._version) for p in self.encoder.parameters())
-
     def encode(self, cond: Tensor) -> Tensor:
         """(B, To·O), or (To·O,) for a batch of one -> (B, To·(embed_dim + S)).
 
@@ -282,19 +278,16 @@ class ImageMLPNet(nn.Module):
         rows = cond[None] if cond.dim() == 1 else cond
         if torch.is_grad_enabled() or self.training:
             return self.features(rows)
-        inference = cond.is_inference()
-        version = None if inference else cond._version
-        weights = self._weights_key()
-        cached = getattr(self, "_cache", None)
-        if (cached is not None and cached[0] is cond and cached[1] == version and cached[2] == weights
-                and (not inference or torch.equal(cached[3], cond))):
-            return cached[4]
+        cache = self.__dict__.setdefault("_feature_cache", FeatureCache())
+        weights = FeatureCache.weights_key(self.encoder)
+        out = cache.get(cond, weights)
+        if out is not None:
+            return out
         if rows.shape[0] > 1 and bool((rows == rows[:1]).all()):
             out = self.features(rows[:1]).expand(rows.shape[0], -1)
         else:
             out = self.features(rows)
-        # holds cond (its storage cannot be reused); an inference tensor has no version: keep a copy
-        self._cache = (cond, version, weights, cond.clone() if inference else None, out)
+        cache.put(cond, weights, out)
         return out
 
     def forward(self, x: Tensor, t: Tensor | float, cond: Tensor | None = None) -> dict[str, Tensor]:

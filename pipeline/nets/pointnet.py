@@ -28,7 +28,7 @@ import torch
 import torch.nn as nn
 from torch import Tensor
 
-from .common import ACTIVATIONS, as_heads
+from .common import ACTIVATIONS, FeatureCache, as_heads
 from .mlp import MLPConfig, MLPNet
 
 
@@ -127,18 +127,18 @@ class PointNetMLPNet(nn.Module):
 
         Sampling (no grad) calls the net K times with the same cond, usually one cloud
         repeated for N grasps: there the encoding of each distinct cloud is computed once
-        and kept while the same cond tensor (unmodified: same version) comes back."""
+        and kept while the same cond tensor comes back unmodified and the encoder's weights are
+        unchanged (nets.common.FeatureCache; inference tensors too)."""
         if cond is None or cond.shape[-1] not in (3, self.cfg.cond_dim):
             raise ValueError(f"cond: expected (B, {self.cfg.cond_dim}) points, got "
                              f"{None if cond is None else tuple(cond.shape)}")
         if torch.is_grad_enabled() or self.training:
             return self.encoder(cond.reshape(cond.shape[0], -1, 3))
-        cached = getattr(self, "_cache", None)
-        if cached is not None and cached[0] is cond and cached[1] == cond._version:
-            return cached[2]
-        flat = cond.reshape(cond.shape[0], -1)
-        out = encode_distinct(self.encoder, flat)
-        self._cache = (cond, cond._version, out)   # holds cond: its storage cannot be reused
+        cache = self.__dict__.setdefault("_feature_cache", FeatureCache())
+        weights = FeatureCache.weights_key(self.encoder)
+        out = cache.get(cond, weights)
+        if out is None:
+            out = cache.put(cond, weights, encode_distinct(self.encoder, cond.reshape(cond.shape[0], -1)))
         return out
 
     def forward(self, x: Tensor, t: Tensor | float, cond: Tensor | None = None) -> dict[str, Tensor]:
