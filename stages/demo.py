@@ -116,6 +116,36 @@ def prefix_of(cfg: DemoConfig) -> str:
     return data_prefix_of(cfg) + ("" if cfg.data_size is None else f"-{cfg.data_size}")
 
 
+# the demo-wide options a model's training reads, by what the method is: a run trained with
+# any of them changed is another run, so its name says so (variant_of)
+_INTERPOLANT_OPTIONS = ("sampler", "velocity", "gamma_scale", "eps_scale")
+_DDIM_OPTIONS = ("prediction",)
+
+
+def variant_of(cfg: DemoConfig, m: Model) -> str:
+    """The suffix of a model's run name for the options it was trained with that differ from
+    DemoConfig's defaults ("-velocity-decomposed", "-sampler-ode-gamma-0.3"; "" with the
+    defaults, so default runs keep their names). Without it a `--velocity decomposed` demo
+    would train into, and replace, the `target` runs of the same name."""
+    base = DemoConfig()
+    parts = [f"-{k.removesuffix('_scale')}-{getattr(cfg, k):g}" if isinstance(getattr(cfg, k), float)
+             else f"-{k}-{getattr(cfg, k)}" for k in _options_read(m) if getattr(cfg, k) != getattr(base, k)]
+    return "".join(parts)
+
+
+def _options_read(m: Model) -> tuple[str, ...]:
+    return _INTERPOLANT_OPTIONS if get_method(m.method).interpolates else \
+        _DDIM_OPTIONS if m.method == "ddim" else ()
+
+
+def _trained_options(cfg: DemoConfig, m: Model) -> dict:
+    """The five options as the model's training gets them: the demo's where the method reads
+    them, the defaults where it does not (so a DDIM run is the same run, and current, under any
+    --velocity)."""
+    base, read = DemoConfig(), _options_read(m)
+    return {k: getattr(cfg if k in read else base, k) for k in (*_INTERPOLANT_OPTIONS, *_DDIM_OPTIONS)}
+
+
 def out_folder(cfg: DemoConfig) -> Path:
     if cfg.out:
         return Path(cfg.out)
@@ -146,8 +176,7 @@ def train_config(m: Model, dataset: str, cvae_run: str, name: str, b: Budget, cf
     source = m.source_ref(cvae_run)
     return train_stage.TrainRunConfig(
         dataset=dataset, method=m.method, source=source, interpolant=m.interpolant, power=3,
-        gamma_scale=cfg.gamma_scale, eps_scale=cfg.eps_scale, sampler=cfg.sampler, velocity=cfg.velocity,
-        prediction=cfg.prediction, net=b.net, image=b.image,
+        **_trained_options(cfg, m), net=b.net, image=b.image,
         down_dims=b.down_dims, hidden=b.hidden, depth=b.depth, obs_horizon=b.obs_horizon,
         pred_horizon=b.pred_horizon, action_horizon=b.action_horizon, steps=b.train_steps,
         batch_size=b.batch_size, lr=b.lr, windows=windows_of(cfg), coupling=m.coupling,
@@ -211,7 +240,7 @@ def _run(cfg: DemoConfig, log: Log | None, start: Start | None) -> DemoResult:
         runs, trainings = {}, []
         for m in models_of(cfg, task):
             for ts in train_seeds:                 # training seed 0 keeps the run's plain name
-                name = m.name(tprefix) + (f"-t{ts}" if ts else "")
+                name = m.name(tprefix) + variant_of(cfg, m) + (f"-t{ts}" if ts else "")
                 tcfg = train_config(m, dataset.name, cvae_name, name, b, cfg, seed=ts)
                 runs[(m, ts)] = runs_dir() / tcfg.out
                 trainings.append(flow.job(f"train {name}", jobs.train_job, tcfg))

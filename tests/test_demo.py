@@ -318,3 +318,38 @@ def test_train_seeds_train_each_model_per_seed_and_pool_them(workdirs):
     assert kinds == {"cvae+noise=1", "cvae+noise=1+posterior"}
     assert all(c["runs"] == 2 for c in stats["cells"] if c["method"] != "source")
     assert "CVAE + noise 1, posterior coupling" in (out / "report" / "table.md").read_text()
+
+
+def test_run_names_say_which_non_default_options_trained_them():
+    """A run's name carries the demo-wide options its method reads where they differ from the
+    defaults; with the defaults the names are the plain ones."""
+    from stages.demo import DemoConfig, models_of, variant_of
+    base = DemoConfig(setting="door-human", budget="tiny")
+    models = {m.key: m for m in models_of(base, "adroit-door")}
+    bridger, ddim, residual = models["bridger-power-cvae"], models["ddim"], models["residual-cvae"]
+    assert {variant_of(base, m) for m in models.values()} == {""}
+    dec = DemoConfig(setting="door-human", budget="tiny", velocity="decomposed", gamma_scale=0.3)
+    assert variant_of(dec, bridger) == "-velocity-decomposed-gamma-0.3"
+    assert variant_of(dec, ddim) == variant_of(dec, residual) == ""         # neither reads them
+    eps = DemoConfig(setting="door-human", budget="tiny", prediction="epsilon", sampler="ode")
+    assert (variant_of(eps, ddim), variant_of(eps, bridger), variant_of(eps, residual)) == \
+        ("-prediction-epsilon", "-sampler-ode", "")
+
+
+@pytest.mark.slow
+def test_a_demo_with_another_velocity_keeps_the_default_runs(workdirs):
+    """`--velocity decomposed` trains BRIDGeR into runs of its own; the default demo's BRIDGeR
+    run is left as it was (same weights), and DDIM, which does not read the option, is shared
+    (skipped as current)."""
+    _, runs = workdirs
+    base = ["demo", "--budget", "tiny", "--models", "bridger-power-cvae-noise1,ddim"]
+    assert CliRunner().invoke(load_commands(), [*base, "--out", str(runs / "a")]).exit_code == 0
+    plain = runs / "demo-door-scripted-tiny-bridger-power-cvae-noise1"
+    weights = (plain / "model.safetensors").read_bytes()
+    res = CliRunner().invoke(load_commands(), [*base, "--velocity", "decomposed", "--out", str(runs / "b")])
+    assert res.exit_code == 0, res.output
+    assert "demo-door-scripted-tiny-ddim is current, skipped" in res.output
+    dec = runs / "demo-door-scripted-tiny-bridger-power-cvae-noise1-velocity-decomposed"
+    assert json.loads((dec / "config.json").read_text())["policy"]["velocity"] == "decomposed"
+    assert json.loads((plain / "config.json").read_text())["policy"]["velocity"] == "target"
+    assert (plain / "model.safetensors").read_bytes() == weights
