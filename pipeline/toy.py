@@ -103,6 +103,19 @@ def sample_source(name: str, target: str, n: int, generator: torch.Generator | N
     return pts + BLUR_SD * torch.randn(n, 2, generator=generator)
 
 
+OUTSIDE_SDS = 3.0            # `outside_modes`: a point farther than this many RING_SD from every centre
+
+
+def outside_modes(points: Tensor, target: str) -> float | None:
+    """For `ring`, the fraction of points (n, 2) farther than OUTSIDE_SDS · RING_SD from every
+    mode centre (for the ring itself exp(−OUTSIDE_SDS²/2) ≈ 1.1 %): where a generated set
+    misses the modes, between them or off the circle. None for the other targets."""
+    if target != "ring":
+        return None
+    nearest = torch.cdist(points.double(), ring_centres().double()).min(dim=1).values
+    return float((nearest > OUTSIDE_SDS * RING_SD).double().mean())
+
+
 def as_actions(points: Tensor) -> Tensor:
     """(n, 2) points → (n, 1, 2) action chunks (H = 1, A = 2) for the policy."""
     return points.reshape(points.shape[0], 1, 2)

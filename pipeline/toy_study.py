@@ -23,7 +23,7 @@ from pipeline.bridge.policy import Policy, PolicyConfig
 from pipeline.bridge.schedules import Interpolant
 from pipeline.metrics import emd, spearman
 from pipeline.nets import build_net
-from pipeline.toy import as_actions, as_points, sample_source, sample_target
+from pipeline.toy import as_actions, as_points, outside_modes, sample_source, sample_target
 from pipeline.training import TrainConfig, train
 
 DDIM_MAX_STEPS = DDIMConfig().train_steps  # DDIM can take at most this many inference steps
@@ -172,6 +172,7 @@ def train_and_evaluate(cfg, spec: ModelSpec, reference: torch.Tensor, on_log=Non
     # source); DDIM starts from the same N(0, I) draw as the Gaussian source.
     a0 = as_actions(sample_source(source, target, cfg.n_samples, seeded_generator("source", spec.seed, target, source)))
     emd_source = emd(as_points(a0), reference)
+    outside_source = outside_modes(as_points(a0), target)
     for K in cfg.steps:
         if not spec.samples_at(K):
             continue
@@ -189,7 +190,8 @@ def train_and_evaluate(cfg, spec: ModelSpec, reference: torch.Tensor, on_log=Non
             sampler=cfg.sampler if spec.m.interpolates else spec.method,
             coupling=cfg.coupling if spec.m.interpolates else None, steps=K, seed=spec.seed,
             train_steps=cfg.train_steps, n_samples=cfg.n_samples, final_loss=out.final_loss,
-            emd_source=emd_source, emd_generated=emd(as_points(a1), reference)))
+            emd_source=emd_source, emd_generated=emd(as_points(a1), reference),
+            outside_source=outside_source, outside_generated=outside_modes(as_points(a1), target)))
     return out
 
 
@@ -411,5 +413,7 @@ SCHEMA = {
     "target": pl.Utf8, "source": pl.Utf8, "method": pl.Utf8, "interpolant": pl.Utf8, "gamma_scale": pl.Float64,
     "eps_scale": pl.Float64, "sampler": pl.Utf8, "steps": pl.Int64, "seed": pl.Int64, "train_steps": pl.Int64,
     "n_samples": pl.Int64, "final_loss": pl.Float64, "emd_source": pl.Float64, "emd_generated": pl.Float64,
-    "emd_floor": pl.Float64,
+    "emd_floor": pl.Float64, "coupling": pl.Utf8,
+    # ring only: the fraction of points farther than 3 sd from every mode (pipeline.toy.outside_modes)
+    "outside_source": pl.Float64, "outside_generated": pl.Float64,
 }

@@ -82,6 +82,22 @@ def test_ring_has_eight_modes_at_the_right_radius():
     assert own.std(dim=0).numpy() == pytest.approx([RING_SD, RING_SD], rel=0.05)
 
 
+def test_outside_modes_counts_the_points_off_every_mode():
+    from pipeline.toy import OUTSIDE_SDS, outside_modes
+    centres = ring_centres()
+    assert outside_modes(centres, "ring") == 0.0
+    assert outside_modes(torch.zeros(4, 2), "ring") == 1.0               # the ring's centre: no mode
+    half = torch.cat([centres, (centres[:4] + centres[1:5]) / 2])         # 8 on modes, 4 half-way between
+    assert outside_modes(half, "ring") == pytest.approx(4 / 12)
+    r = OUTSIDE_SDS * RING_SD
+    edge = centres[:2] + torch.tensor([[0.99 * r, 0.0], [0.0, 1.01 * r]])
+    assert outside_modes(edge, "ring") == 0.5
+    # a draw of the ring: P(|N(0, sd² I₂)| > 3 sd) = exp(-9/2) = 1.11 %
+    frac = outside_modes(sample_target("ring", 40000, g(1)), "ring")
+    assert frac == pytest.approx(math.exp(-OUTSIDE_SDS ** 2 / 2), abs=0.003)
+    assert outside_modes(sample_target("moons", 10, g(0)), "moons") is None
+
+
 @pytest.mark.parametrize("target", TARGETS)
 def test_targets_sizes_seeds_and_range(target):
     a, b, c = sample_target(target, 500, g(3)), sample_target(target, 500, g(3)), sample_target(target, 500, g(4))
@@ -142,6 +158,8 @@ def test_cli_writes_every_cell_and_artifact(tiny_run):
     assert dd["source"].to_list() == ["gaussian", "gaussian"] and dd["interpolant"].null_count() == 2
     assert df.height == 6 and df["seed"].unique().to_list() == [0]
     assert df["emd_source"].min() > 0 and df["emd_generated"].is_finite().all()
+    assert df["outside_generated"].is_between(0, 1).all() and df["outside_source"].is_between(0, 1).all()
+    assert br["coupling"].unique().to_list() == ["independent"] and dd["coupling"].null_count() == 2
     for name in ("fig3_sources_ring.png", "fig4_emd_ring.png", "fig5_interpolants_ring.png", "fig6_gamma_ring.png",
                  "fig_steps_ring.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
