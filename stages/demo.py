@@ -116,10 +116,8 @@ def prefix_of(cfg: DemoConfig) -> str:
     return data_prefix_of(cfg) + ("" if cfg.data_size is None else f"-{cfg.data_size}")
 
 
-# the demo-wide options a model's training reads, by what the method is: a run trained with
-# any of them changed is another run, so its name says so (variant_of)
-_INTERPOLANT_OPTIONS = ("sampler", "velocity", "gamma_scale", "eps_scale")
-_DDIM_OPTIONS = ("prediction",)
+# the demo-wide options a model's training may read; each method's record says which it does
+_TRAINING_OPTIONS = ("sampler", "velocity", "gamma_scale", "eps_scale", "prediction")
 
 
 def variant_of(cfg: DemoConfig, m: Model) -> str:
@@ -134,8 +132,7 @@ def variant_of(cfg: DemoConfig, m: Model) -> str:
 
 
 def _options_read(m: Model) -> tuple[str, ...]:
-    return _INTERPOLANT_OPTIONS if get_method(m.method).interpolates else \
-        _DDIM_OPTIONS if m.method == "ddim" else ()
+    return get_method(m.method).reads
 
 
 def _trained_options(cfg: DemoConfig, m: Model) -> dict:
@@ -143,7 +140,7 @@ def _trained_options(cfg: DemoConfig, m: Model) -> dict:
     them, the defaults where it does not (so a DDIM run is the same run, and current, under any
     --velocity)."""
     base, read = DemoConfig(), _options_read(m)
-    return {k: getattr(cfg if k in read else base, k) for k in (*_INTERPOLANT_OPTIONS, *_DDIM_OPTIONS)}
+    return {k: getattr(cfg if k in read else base, k) for k in _TRAINING_OPTIONS}
 
 
 def out_folder(cfg: DemoConfig) -> Path:

@@ -31,6 +31,9 @@ class Method:
     #                                        velocity, sampler, score, times and coupling choices apply
     steps_matter: ClassVar[bool] = True    # K changes the output (residual: one forward whatever K)
     primary: ClassVar[bool] = False        # the method this project is about (the demo records it)
+    # the demo-wide training options (DemoConfig / TrainRunConfig fields) this method's model
+    # depends on: a run trained with one of them changed is another run (stages.demo.variant_of)
+    reads: ClassVar[tuple[str, ...]] = ()
 
     def validate(self, cfg) -> None:
         """ValueError if `cfg` (a PolicyConfig of this method) cannot train or sample."""
@@ -91,6 +94,7 @@ class Bridger(Method):
 
     name, label, order = "bridger", "BRIDGeR", 0
     uses_source = interpolates = primary = True
+    reads = ("sampler", "velocity", "gamma_scale", "eps_scale")
 
     def validate(self, cfg) -> None:
         if not cfg.score and cfg.sampler in SCORE_SAMPLERS:
@@ -130,6 +134,7 @@ class DDIM(Method):
 
     name, label, order = "ddim", "DDIM", 2
     uses_source = False
+    reads = ("prediction",)
 
     def heads(self, cfg) -> tuple[str, ...]:
         return (cfg.ddim.head,)
