@@ -50,6 +50,7 @@ def toy(
     coupling: Optional[str] = typer.Option(None, "--coupling", help="BRIDGeR's training pairs: independent | ot (minibatch optimal transport) [default: independent]."),
     fig_steps: Optional[int] = typer.Option(None, "--fig-steps", help="K of the runs in the step-grid figures [default: 10]."),
     hidden: Optional[int] = typer.Option(None, "--hidden", help="MLP width [default: 128]."),
+    fourier_scale: Optional[float] = typer.Option(None, "--fourier-scale", help="σ of 64 random Fourier features of the point fed to every model's MLP (Tancik et al. 2020); 0 = none [default: 0]."),
     batch_size: Optional[int] = typer.Option(None, "--batch-size", help="Training batch (with --coupling ot: the size of each exact assignment) [default: 256]."),
     threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads per model [default: 1]."),
     workers: Optional[int] = typer.Option(None, "--workers", help="Models trained in parallel processes; 0 = one per core [default: 0]."),
@@ -66,6 +67,6 @@ def toy(
         steps=_numbers("--steps", steps, int), seeds=_numbers("--seeds", seeds, int), train_steps=train_steps,
         n_samples=n_samples, ddim=False if no_ddim else None, sampler=sampler, velocity=velocity, score=score, coupling=coupling,
         fig_steps=fig_steps,
-        hidden=hidden, batch_size=batch_size, threads=threads, workers=workers, overwrite=overwrite)
+        hidden=hidden, fourier_scale=fourier_scale, batch_size=batch_size, threads=threads, workers=workers, overwrite=overwrite)
     path = stage.run(cfg)
     typer.echo(str(path))

@@ -27,6 +27,7 @@ from pipeline.toy import as_actions, as_points, outside_modes, sample_source, sa
 from pipeline.training import TrainConfig, train
 
 DDIM_MAX_STEPS = DDIMConfig().train_steps  # DDIM can take at most this many inference steps
+TOY_FOURIER_FEATURES = 64               # random Fourier features of the point when the toy uses them (--fourier-scale)
 # The study's two methods: BRIDGeR from each source, and DDIM from N(0, I)
 BRIDGER, DDIM = methods.Bridger.name, methods.DDIM.name
 
@@ -148,7 +149,8 @@ def train_and_evaluate(cfg, spec: ModelSpec, reference: torch.Tensor, on_log=Non
     train_seed = derive_seed("train", spec.seed, spec.target, spec.method, spec.source, spec.interpolant,
                              spec.gamma_scale, cfg.train_steps, cfg.hidden, cfg.depth)
     torch.manual_seed(train_seed)
-    net = build_net("mlp", action_dim=2, horizon=1, cond_dim=0, hidden=cfg.hidden, depth=cfg.depth, heads=pcfg.heads)
+    ff = dict(fourier_features=TOY_FOURIER_FEATURES, fourier_scale=cfg.fourier_scale) if cfg.fourier_scale else {}
+    net = build_net("mlp", action_dim=2, horizon=1, cond_dim=0, hidden=cfg.hidden, depth=cfg.depth, heads=pcfg.heads, **ff)
     policy = Policy(pcfg, net)
     target, source, uses_source = spec.target, spec.source, pcfg.uses_source
 

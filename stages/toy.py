@@ -84,6 +84,7 @@ class ToyConfig:
     fig_steps: int = 10          # K of the runs drawn in Figs. 3, 5, 6 (nearest K in `steps`)
     hidden: int = 128
     depth: int = 3
+    fourier_scale: float = 0.0   # σ of the MLP's 64 random Fourier features of the point (0: none)
     batch_size: int = 256
     lr: float = 1e-3
     threads: int = 1             # torch CPU threads per model; a small MLP trains fastest on one
@@ -151,6 +152,8 @@ def validate(cfg: ToyConfig) -> list[str]:
             raise _bad(option, value, f"an integer >= {lo}")
     if not (cfg.lr > 0):
         raise _bad("--lr", cfg.lr, "a number > 0")
+    if not (isinstance(cfg.fourier_scale, (int, float)) and math.isfinite(cfg.fourier_scale) and cfg.fourier_scale >= 0):
+        raise _bad("--fourier-scale", cfg.fourier_scale, "a number σ >= 0 (0: no Fourier features)")
     notes = []
     if cfg.ddim:
         skipped = [k for k in cfg.steps if k > DDIM_MAX_STEPS]

@@ -42,7 +42,7 @@ NOT_FIELDS = {
 # so None is the CLI's default for every field a preset or the config sets.
 PRESET_OPTIONS = {"toy": {"targets", "sources", "interpolants", "gamma_scales", "eps_scale", "steps", "seeds",
                           "train_steps", "n_samples", "sampler", "velocity", "score", "coupling", "fig_steps",
-                          "hidden", "batch_size", "threads", "workers"}}
+                          "hidden", "fourier_scale", "batch_size", "threads", "workers"}}
 # Disagreements kept on purpose: (command, option) -> why. Keep this short, and say so in the
 # README's "The command line" if a user would be surprised.
 KEPT = {

@@ -166,6 +166,38 @@ def test_batch_rows_are_independent():
     torch.testing.assert_close(net(x[1:2], t[1:2], cond[1:2])["v"], full[1:2])
 
 
+
+def test_fourier_features_closed_form():
+    """The action part of the MLP's input is [x, sin 2πxB, cos 2πxB] with the net's own B."""
+    net = small("mlp", fourier_features=6, fourier_scale=2.0)
+    B_ = net.frequencies
+    assert B_.shape == (H * A, 6)
+    flat = torch.randn(B, H * A, generator=torch.Generator().manual_seed(3))
+    phase = 2 * torch.pi * flat @ B_
+    torch.testing.assert_close(net.features(flat), torch.cat([flat, phase.sin(), phase.cos()], -1))
+    zero = net.features(torch.zeros(1, H * A))                    # sin 0 = 0, cos 0 = 1
+    assert zero[0, : H * A + 6].abs().max() == 0 and (zero[0, H * A + 6:] == 1).all()
+    # the frequencies' spread is the scale (48 · 6 draws of N(0, 2²))
+    assert 1.6 < float(B_.std()) < 2.4
+
+
+def test_fourier_frequencies_travel_with_the_weights():
+    """B is a buffer: a net rebuilt from its config under another seed and loaded from the
+    state dict gives the same outputs; a net without features has no such buffer."""
+    torch.manual_seed(0)
+    net = small("mlp", fourier_features=4)
+    torch.manual_seed(1)
+    again = small("mlp", fourier_features=4)
+    assert not torch.equal(again.frequencies, net.frequencies)
+    again.load_state_dict(net.state_dict())
+    x, t, cond = inputs()
+    torch.testing.assert_close(again(x, t, cond)["v"], net(x, t, cond)["v"], rtol=0, atol=0)
+    assert "frequencies" not in small("mlp").state_dict()
+    with pytest.raises(ValueError, match="fourier"):
+        MLPConfig(action_dim=A, horizon=H, fourier_features=-1)
+    with pytest.raises(ValueError, match="fourier"):
+        MLPConfig(action_dim=A, horizon=H, fourier_features=4, fourier_scale=0.0)
+
 # --- EMA -------------------------------------------------------------------------------
 
 
