@@ -13,6 +13,13 @@
    output moves one-for-one with the source sample, 0 when it ignores it (independent
    coupling's optimum E[a1 | a0] = E[a1]).
 
+3. `ideal_one_step`: what the coupling alone allows at K = 1, without a network. The jump
+   sampler's one step returns the network's â1 at t = 0, whose optimum is E[a1 | a0] under
+   the training pairs. Estimated by the mean a1 of the k nearest a0 among `pairs` pairs
+   drawn as training draws them (independent, or exact OT within each batch of `batch`),
+   its EMD to the ring is the K = 1 figure a perfect regression would reach. Independent
+   pairs collapse it onto E[a1] (the ring's centre: EMD ≈ the radius, 0.75).
+
 `python -m bench --only coupling`; `run(out, train_steps=..., n=...)` takes a smaller size
 (tests/test_bench.py runs it tiny).
 """
@@ -120,8 +127,39 @@ def _ring_cell(source, interp, coupling, seed, train_steps, n, reference) -> dic
     return cell
 
 
+def ideal_one_step(source: str = "blurred", coupling: str = "ot", batch: int = 256, pairs: int = 131_072,
+                   k: int = 32, n: int = 1000, seed: int = 0) -> dict:
+    """EMD to a ring draw of the k-nearest-neighbour estimate of E[a1 | a0] at n fresh source
+    draws, from `pairs` training pairs of the given coupling (see the module docstring)."""
+    from scipy.spatial import cKDTree  # noqa: PLC0415
+
+    from pipeline.bridge.couplings import ot_pair  # noqa: PLC0415
+    from pipeline.toy import outside_modes  # noqa: PLC0415
+
+    gen = torch.Generator().manual_seed(seed)
+    a0s, a1s = [], []
+    t0 = time.perf_counter()
+    for _ in range(max(1, pairs // batch)):
+        a1 = sample_target("ring", batch, gen)
+        a0 = sample_source(source, "ring", batch, gen)
+        a0s.append(ot_pair(a1, a0) if coupling == "ot" else a0)
+        a1s.append(a1)
+    pair_s = time.perf_counter() - t0
+    a0_all, a1_all = torch.cat(a0s).numpy(), torch.cat(a1s).numpy()
+    query = sample_source(source, "ring", n, torch.Generator().manual_seed(seed + 1)).numpy()
+    reference = sample_target("ring", n, torch.Generator().manual_seed(seed + 2))
+    _, idx = cKDTree(a0_all).query(query, k=min(k, len(a0_all)))
+    pred = torch.from_numpy(a1_all[idx.reshape(n, -1)].mean(axis=1))
+    return {"source": source, "coupling": coupling, "batch": batch, "pairs": len(a0_all), "k": k, "n": n,
+            "seed": seed, "emd_K1_ideal": emd(pred, reference),
+            "floor": emd(sample_target("ring", n, torch.Generator().manual_seed(seed + 3)), reference),
+            "outside": outside_modes(pred, "ring"), "pair_s": pair_s}
+
+
 def run(out: Path, train_steps: int = 1500, n: int = 1000, seeds=(0, 1)) -> dict:
     with threads(1):
         return {"machine": machine(), "published_fraction": published_fraction(),
-                "ring": ring(train_steps=train_steps, n=n, seeds=seeds)}
+                "ring": ring(train_steps=train_steps, n=n, seeds=seeds),
+                "ideal_one_step": [ideal_one_step("blurred", c, b, n=n) for c, b in
+                                   (("independent", 256), ("ot", 256), ("ot", 1024))]}
 
