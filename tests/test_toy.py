@@ -249,6 +249,8 @@ def test_existing_folder_needs_overwrite(tiny_run):
     (["--sampler", "euler"], "--sampler"),
     (["--preset", "huge"], "--preset"),
     (["--n-samples", "1"], "--n-samples"),
+    (["--fourier-scale", "-1"], "--fourier-scale"),
+    (["--fourier-scale", "nan"], "--fourier-scale"),
 ])
 def test_bad_options_exit_2_before_any_work(tmp_path, args, option):
     out = tmp_path / "bad"
