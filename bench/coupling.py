@@ -21,7 +21,7 @@
    pairs collapse it onto E[a1] (the ring's centre: EMD ≈ the radius, 0.75).
 
 `python -m bench --only coupling`; `run(out, train_steps=..., n=...)` takes a smaller size
-(tests/test_bench.py runs it tiny).
+(tests/test_couplings.py runs it tiny).
 """
 from __future__ import annotations
 
@@ -136,6 +136,8 @@ def ideal_one_step(source: str = "blurred", coupling: str = "ot", batch: int = 2
     from pipeline.bridge.couplings import ot_pair  # noqa: PLC0415
     from pipeline.toy import outside_modes  # noqa: PLC0415
 
+    if coupling not in ("independent", "ot"):
+        raise ValueError(f"coupling: {coupling!r}; the ring's ideal one step takes independent or ot")
     gen = torch.Generator().manual_seed(seed)
     a0s, a1s = [], []
     t0 = time.perf_counter()

@@ -293,7 +293,9 @@ def summarize(cfg, df: pl.DataFrame, notes: list[str]) -> tuple[str, dict]:
              f"Preset `{cfg.preset}`: targets {', '.join(cfg.targets)}; sources {', '.join(cfg.sources)}; "
              f"interpolants {', '.join(cfg.interpolants)}; d ∈ {{{', '.join(f'{d:g}' for d in cfg.gamma_scales)}}}; "
              f"c = {cfg.eps_scale:g}; sampler {cfg.sampler}; K ∈ {{{', '.join(map(str, ks))}}}; seeds "
-             f"{', '.join(map(str, cfg.seeds))}; {cfg.train_steps} training steps; EMD by exact optimal transport "
+             f"{', '.join(map(str, cfg.seeds))}; {cfg.train_steps} training steps; coupling {cfg.coupling}; MLP width "
+             f"{cfg.hidden}" + (f" with {TOY_FOURIER_FEATURES} Fourier features, σ = {cfg.fourier_scale:g}"
+                                if cfg.fourier_scale else "") + f"; EMD by exact optimal transport "
              f"between {cfg.n_samples} generated samples and {cfg.n_samples} fresh target samples.", ""]
     headline: dict = {}
     for target in cfg.targets:

@@ -117,8 +117,8 @@ def test_coupling_benchmark_mechanism_and_a_tiny_run(tmp_path):
 def test_ideal_one_step_collapses_under_independent_pairs_and_not_under_ot():
     """bench.coupling.ideal_one_step: with independent pairs E[a1 | a0] = E[a1], the ring's
     centre, so every estimate sits near the origin and its EMD to the ring is about the
-    radius (0.75, less the small spread of the k-means about the origin); minibatch-OT pairs keep the clusters apart, far below
-    that. Seeded draws: the same numbers on every CPU."""
+    radius (0.75, less the small spread of the k-means about the origin); minibatch-OT pairs
+    keep the clusters apart, far below that. Seeded draws: the same numbers on every CPU."""
     from bench import coupling
     from pipeline.toy import RING_RADIUS
 
@@ -127,4 +127,5 @@ def test_ideal_one_step_collapses_under_independent_pairs_and_not_under_ot():
     assert ind["outside"] == 1.0
     ot = coupling.ideal_one_step("blurred", "ot", batch=64, pairs=8192, k=16, n=200)
     assert ot["emd_K1_ideal"] < 0.25 and ot["outside"] < 0.6 and ot["pairs"] == 8192
-
+    with pytest.raises(ValueError, match="coupling"):
+        coupling.ideal_one_step("blurred", "posterior", batch=64, pairs=64)

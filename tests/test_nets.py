@@ -166,7 +166,6 @@ def test_batch_rows_are_independent():
     torch.testing.assert_close(net(x[1:2], t[1:2], cond[1:2])["v"], full[1:2])
 
 
-
 def test_fourier_features_closed_form():
     """The action part of the MLP's input is [x, sin 2πxB, cos 2πxB] with the net's own B."""
     net = small("mlp", fourier_features=6, fourier_scale=2.0)
@@ -197,6 +196,9 @@ def test_fourier_frequencies_travel_with_the_weights():
         MLPConfig(action_dim=A, horizon=H, fourier_features=-1)
     with pytest.raises(ValueError, match="fourier"):
         MLPConfig(action_dim=A, horizon=H, fourier_features=4, fourier_scale=0.0)
+    with pytest.raises(ValueError, match="fourier"):
+        MLPConfig(action_dim=A, horizon=H, fourier_features=4, fourier_scale=float("inf"))
+
 
 # --- EMA -------------------------------------------------------------------------------
 

@@ -4,11 +4,12 @@ the 2D toy study (H=1, A=2, no conditioning), where it has to be fast.
 Optionally the chunk also enters through random Fourier features (Tancik et al., "Fourier
 features let networks learn high frequency functions in low dimensional domains", NeurIPS
 2020): [x, sin 2πxB, cos 2πxB] with B ~ N(0, σ²) drawn once at construction and kept as a
-buffer (saved with the weights). An MLP on raw coordinates fits smooth functions first; the
-one-step map of an OT-coupled bridge jumps between modes at the plan's boundaries, and the
-features let it fit that jump (README, the 2D study)."""
+buffer (saved with the weights). An MLP on raw coordinates fits smooth functions first, and
+an OT-coupled bridge's map jumps between modes at the plan's boundaries. On the 2D ring the
+features lowered the EMD from K = 2 on and did not change K = 1 (README, the 2D study)."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -38,7 +39,7 @@ class MLPConfig:
         for name in ("action_dim", "horizon", "hidden"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected a positive integer, got {getattr(self, name)}")
-        if self.fourier_features < 0 or not self.fourier_scale > 0:
+        if self.fourier_features < 0 or not (math.isfinite(self.fourier_scale) and self.fourier_scale > 0):
             raise ValueError(f"fourier_features >= 0 and fourier_scale > 0 expected, got "
                              f"{self.fourier_features} and {self.fourier_scale}")
         if self.cond_dim < 0 or self.depth < 0:
