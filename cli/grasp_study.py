@@ -7,6 +7,7 @@ import typer
 from rich.console import Console
 
 from cli.app import app
+from cli.demo import _ints
 from stages.configs import default_of
 from stages.grasp_study import GraspStudyConfig  # light: no torch
 
@@ -22,17 +23,22 @@ def grasp_study(
     sampler: str = typer.Option(default_of(GraspStudyConfig, "sampler"), help="BRIDGeR's sampler: jump | ode | sde | heun | published"),
     device: str = typer.Option(default_of(GraspStudyConfig, "device"), help="auto | cpu | cuda | cuda:N"),
     threads: int = typer.Option(default_of(GraspStudyConfig, "threads"), help="torch CPU threads for fitting and training"),
-    seed: int = typer.Option(default_of(GraspStudyConfig, "seed"), help="seed of the dataset, the CVAE and every model"),
+    seed: int = typer.Option(default_of(GraspStudyConfig, "seed"), help="seed of the dataset and the CVAE"),
+    train_seeds: Optional[str] = typer.Option(None, help="train every model once per seed, comma list; cells pool the "
+                                                         "runs and their standard errors include the spread between "
+                                                         "them [default: the budget's: 0,1,2 for default, 0 for tiny]"),
     workers: Optional[int] = typer.Option(None, help="trainings side by side [default: one per core]"),
     executor: str = typer.Option(default_of(GraspStudyConfig, "executor"), help="local (worker processes) | ray (Ray tasks; RAY_ADDRESS: a cluster)"),
     overwrite: bool = typer.Option(default_of(GraspStudyConfig, "overwrite"), help="redo every stage even where its manifest is current"),
 ) -> None:
     """Procedural grasp dataset -> CVAE -> BRIDGeR (CVAE, heuristic, Gaussian; Power3 and Linear),
-    DDIM and residual -> evaluation at each K -> report (Tables II / VI / VII layout)."""
+    DDIM, residual and SE(3)-DiF, each once per training seed -> evaluation at each K -> report
+    (Tables II / VI / VII layout)."""
     from stages import grasp_study as stage  # noqa: PLC0415
 
     cfg = stage.GraspStudyConfig(budget=budget, out=out, gamma_scale=gamma_scale, eps_scale=eps_scale,
                                  sampler=sampler, device=device, threads=threads, seed=seed, workers=workers,
+                                 train_seeds=None if train_seeds is None else _ints("--train-seeds", train_seeds),
                                  executor=executor, overwrite=overwrite)
     result = stage.run(cfg, log=lambda line: console.print(line))
     done = [k for k, v in result.skipped.items() if v]

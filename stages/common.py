@@ -54,3 +54,11 @@ def with_threads(cfg, fn):
     device = resolve_device(cfg.device)
     with torch_threads(cfg.torch_threads or (1 if device.type == "cpu" else None)):
         return fn(device)
+
+
+def check_train_seeds(seeds: tuple[int, ...]) -> tuple[int, ...]:
+    """`--train-seeds`: at least one, distinct, each a valid torch seed; returned as given."""
+    seeds = tuple(seeds)
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0 or max(seeds) > 2 ** 63 - 1:
+        raise StageError(f"--train-seeds {','.join(map(str, seeds))}: expected distinct seeds in [0, {2 ** 63 - 1}]")
+    return seeds

@@ -41,7 +41,7 @@ from stages import evaluate as evaluate_stage
 from stages import fit_source as fit_stage
 from stages import report as report_stage
 from stages import train as train_stage
-from stages.common import StageError, atomic_dir, check_out
+from stages.common import StageError, atomic_dir, check_out, check_train_seeds
 from stages.configs import DemoConfig  # the config, light: the CLI reads its defaults
 from stages import jobs
 from stages.demo_data import expert_policy, make_data
@@ -206,11 +206,7 @@ def _run(cfg: DemoConfig, log: Log | None, start: Start | None) -> DemoResult:
                   overwrite=cfg.overwrite, replace_stale=True)
     tasks = tasks_of(cfg)
     windows = windows_of(cfg)
-    train_seeds = train_seeds_of(cfg)
-    if not train_seeds or len(set(train_seeds)) != len(train_seeds) or min(train_seeds) < 0 \
-            or max(train_seeds) > 2 ** 63 - 1:
-        raise StageError(f"--train-seeds {','.join(map(str, train_seeds))}: expected distinct seeds in "
-                         f"[0, {2 ** 63 - 1}]")
+    train_seeds = check_train_seeds(train_seeds_of(cfg))
     if cfg.executor == "ray" and os.environ.get("RAY_ADDRESS"):
         probe_ray_address(os.environ["RAY_ADDRESS"])     # an unreachable cluster fails before any work
     flow = Workflow.of(cfg.workers, cfg.threads, cfg.executor, cfg.device, log=log, start=start)

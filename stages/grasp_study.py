@@ -6,10 +6,13 @@
    (pipeline.grasp.dataset.make_procedural_dataset) -> OUT/datasets/grasp-procedural;
 2. fit-source: the PointNet-conditioned CVAE (about a tenth of the diffusion model's size);
 3. train: BRIDGeR Power3 from the CVAE, the heuristic and the Gaussian, BRIDGeR Linear from
-   the CVAE, DDIM and the residual policy on the CVAE, all with the same PointNet + MLP net;
+   the CVAE, DDIM, the residual policy on the CVAE and SE(3)-DiF, all with the same PointNet +
+   MLP net, each once per training seed (the default budget: 0, 1, 2; seed t > 0 adds "-tT"
+   to the run's name);
 4. evaluate: every model at K in the budget's steps and the bare sources (K = 0) on the
    test (seen categories) and unseen-category objects, N grasps per object and seed;
-5. report: OUT/report/table.md and grasp_vs_steps.png (Tables II / VI / VII layout).
+5. report: OUT/report/table.md and grasp_vs_steps.png (Tables II / VI / VII layout); a cell
+   pools a column's training runs and evaluation seeds.
 
 Everything lives under OUT (OUT/datasets, OUT/runs: $BRIDGER_DATASETS and $BRIDGER_RUNS are
 pointed there while the study runs). Each stage is skipped when its manifest is current
@@ -29,7 +32,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from pipeline.bridge import defaults
-from stages.common import StageError
+from stages.common import StageError, check_train_seeds
 from pipeline.store import find_dataset, runs_dir, threads
 from pipeline.manifest import write_json
 from stages.workflow import Log, Workflow
@@ -55,6 +58,9 @@ class GraspBudget:
     # nats, every sample the mean grasp, at the object's centre: EMD 1.51, success 0); 0.1
     # kept the latent (KL 3.0; EMD 0.64, success 0.04 as a bare source), measured here
     cvae_beta: float = 0.1
+    # every model trained once per seed (the paper: 3); cells pool the runs and their standard
+    # errors include the spread between them (pipeline/analysis/grasp_tables.cells)
+    train_seeds: tuple[int, ...] = (0,)
 
 
 BUDGETS = {
@@ -63,7 +69,7 @@ BUDGETS = {
                         steps=(1, 2)),
     "default": GraspBudget(objects=24, grasps_per_object=64, points=128, cvae_steps=1500, cvae_hidden=128,
                            train_steps=1500, batch_size=64, hidden=256, depth=3, lr=1e-3, warmup_steps=100,
-                           eval_grasps=32, seeds=(0, 1)),
+                           eval_grasps=32, seeds=(0, 1), train_seeds=(0, 1, 2)),
 }
 
 
@@ -93,7 +99,10 @@ class GraspStudyConfig:
     sampler: str = defaults.SAMPLER
     device: str = "auto"
     threads: int = 1
-    seed: int = 0
+    seed: int = 0                     # the dataset's and the CVAE's
+    # every model trained once per seed [default: the budget's]; seed 0 keeps the plain run
+    # name, seed t adds "-tT"; every run is evaluated on the budget's evaluation seeds
+    train_seeds: tuple[int, ...] | None = None
     workers: int | None = None        # trainings side by side [default: one per core]
     executor: str = "local"           # local | ray (pipeline/parallel.py)
     overwrite: bool = False
@@ -165,7 +174,16 @@ def _cvae_current(fcfg) -> bool:
                                {"steps": ds / TABLE_FILE, "meta": ds / META_FILE})
 
 
-def _train_cfg(m: GraspModel, b: GraspBudget, cfg: GraspStudyConfig):
+def run_name(m: GraspModel, seed: int) -> str:
+    """The run of model `m` trained with seed `seed` (seed 0: the plain name)."""
+    return m.name + (f"-t{seed}" if seed else "")
+
+
+def train_seeds_of(cfg: GraspStudyConfig) -> tuple[int, ...]:
+    return check_train_seeds(cfg.train_seeds if cfg.train_seeds is not None else BUDGETS[cfg.budget].train_seeds)
+
+
+def _train_cfg(m: GraspModel, b: GraspBudget, cfg: GraspStudyConfig, seed: int):
     from stages import train as train_stage  # noqa: PLC0415
     from pipeline.grasp.model import grasp_train_config  # noqa: PLC0415
 
@@ -173,9 +191,9 @@ def _train_cfg(m: GraspModel, b: GraspBudget, cfg: GraspStudyConfig):
     return grasp_train_config(train_stage.TrainRunConfig(
         dataset=DATASET, method=m.method, source=source, interpolant=m.interpolant, power=3,
         gamma_scale=cfg.gamma_scale, eps_scale=cfg.eps_scale, sampler=cfg.sampler, hidden=b.hidden, depth=b.depth,
-        steps=b.train_steps, batch_size=b.batch_size, lr=b.lr, warmup_steps=b.warmup_steps, seed=cfg.seed,
+        steps=b.train_steps, batch_size=b.batch_size, lr=b.lr, warmup_steps=b.warmup_steps, seed=seed,
         log_every=max(1, min(10, b.train_steps // 10)), checkpoint_every=max(b.train_steps, 1),
-        device=cfg.device, threads=cfg.threads, out=m.name))
+        device=cfg.device, threads=cfg.threads, out=run_name(m, seed)))
 
 
 def run(cfg: GraspStudyConfig, log: Log | None = None) -> GraspStudyResult:
@@ -183,6 +201,7 @@ def run(cfg: GraspStudyConfig, log: Log | None = None) -> GraspStudyResult:
     if cfg.budget not in BUDGETS:
         raise StageError(f"--budget {cfg.budget!r}: expected one of {', '.join(BUDGETS)}")
     b = BUDGETS[cfg.budget]
+    seeds = train_seeds_of(cfg)
     out = Path(cfg.out) if cfg.out else runs_dir() / ("grasp-study" + ("" if cfg.budget == "default" else f"-{cfg.budget}"))
     out = out.resolve()
     flow = Workflow.of(cfg.workers, cfg.threads, cfg.executor, cfg.device, log=log)
@@ -198,7 +217,9 @@ def run(cfg: GraspStudyConfig, log: Log | None = None) -> GraspStudyResult:
         flow.log(f"fit-source: {'current' if res.skipped else 'fitted'} {res.folder.name} "
                  f"({res.figures.get('params', '?')} parameters)")
         from stages import jobs  # noqa: PLC0415
-        flow.run([flow.job(f"train {m.name}", jobs.train_job, _train_cfg(m, b, cfg)) for m in MODELS],
+        names = [run_name(m, ts) for m in MODELS for ts in seeds]
+        flow.run([flow.job(f"train {run_name(m, ts)}", jobs.train_job, _train_cfg(m, b, cfg, ts))
+                  for m in MODELS for ts in seeds],
                  current=jobs.is_trained(cfg.overwrite),    # independent: `workers` at a time, or as Ray tasks
                  done_line=lambda job, res: f"{job.label} in {res['wall_s']:.0f} s")
         from stages import evaluate as ev  # noqa: PLC0415
@@ -206,11 +227,11 @@ def run(cfg: GraspStudyConfig, log: Log | None = None) -> GraspStudyResult:
         folders = []
         common = dict(steps=b.steps, seeds=b.seeds, grasps=b.eval_grasps, splits=("test", "unseen"),
                       device=cfg.device, overwrite=cfg.overwrite, dataset=DATASET)
-        for m in MODELS:
-            label = f"evaluate {m.name}"
+        for name in names:
+            label = f"evaluate {name}"
             folders.append(flow.timed(label, grasp_evaluate,
-                                      ev.EvalConfig(target=m.name, replace_stale=True, **common)))
-            flow.log(f"evaluate: {m.name} ({flow.walls[label]:.0f} s)")
+                                      ev.EvalConfig(target=name, replace_stale=True, **common)))
+            flow.log(f"evaluate: {name} ({flow.walls[label]:.0f} s)")
         for src in BARE:
             ref = f"cvae:{CVAE}" if src == "cvae" else src
             folders.append(grasp_evaluate(ev.EvalConfig(target=ref, task="grasp", out=f"eval-grasp-{src}",
@@ -222,6 +243,6 @@ def run(cfg: GraspStudyConfig, log: Log | None = None) -> GraspStudyResult:
     table = (rep / "table.md").read_text()
     (out / "report.md").write_text(f"# Grasp study ({cfg.budget} budget)\n\nWall time {wall:.0f} s; "
                                    f"budget {json.dumps(asdict(b))}.\n\n" + table.split("\n", 1)[1])
-    write_json(out / "study.json", {"config": asdict(cfg), "budget": asdict(b), "wall_s": wall,
+    write_json(out / "study.json", {"config": asdict(cfg), "budget": asdict(b), "train_seeds": list(seeds), "wall_s": wall,
                                     "skipped": flow.skipped, "evaluations": [str(f) for f in folders]})
     return GraspStudyResult(out, rep / "table.md", flow.skipped, wall)

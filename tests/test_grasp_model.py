@@ -323,10 +323,31 @@ def test_bad_grasp_input_exits_2(grasp_data, workdirs):
 
 # --- the study end to end ------------------------------------------------------------------------------
 def test_tiny_grasp_study_end_to_end_from_the_cli(workdirs):
+    """Two training seeds: each model's -t1 run is trained and evaluated, and every cell pools
+    both runs (its mean is the mean of the two runs' per-seed means)."""
     out = workdirs[1] / "study"
-    r = invoke("grasp-study", "--budget", "tiny", "--out", out, "--device", "cpu")
+    r = invoke("grasp-study", "--budget", "tiny", "--out", out, "--device", "cpu", "--train-seeds", "0,1")
     assert r.exit_code == 0, r.output
+    for name in ("bridger-cvae", "ddim", "se3dif"):
+        first = json.loads((out / "runs" / name / "manifest.json").read_text())["config"]
+        second = json.loads((out / "runs" / f"{name}-t1" / "manifest.json").read_text())["config"]
+        assert (first["seed"], second["seed"]) == (0, 1)
+        assert {k: v for k, v in first.items() if k not in ("seed", "out")} == \
+            {k: v for k, v in second.items() if k not in ("seed", "out")}
     text = (out / "report" / "table.md").read_text()
+    assert "over 2 training runs per model × 1 evaluation seed" in text, text
+    cells = {(c["split"], c["method"], c["source_kind"], c["interpolant"], c["steps"]): c
+             for c in json.loads((out / "report" / "cells.json").read_text())}
+    cell = cells[("unseen", "bridger", "cvae", "power3", 2)]     # the tiny budget's objects: no test split
+    assert cell["runs"] == 2
+    for metric in ("success_rate", "emd"):      # one evaluation seed: se = sd(2 run means)/sqrt(2) = |diff|/2
+        run_means = [pl.read_parquet(out / "runs" / n / "eval" / "episodes.parquet")
+                     .filter((pl.col("split") == "unseen") & (pl.col("steps") == 2))[metric].mean()
+                     for n in ("bridger-cvae", "bridger-cvae-t1")]
+        assert cell[f"{metric}_mean"] == pytest.approx(sum(run_means) / 2, abs=1e-12)
+        assert cell[f"{metric}_se"] == pytest.approx(abs(run_means[0] - run_means[1]) / 2, abs=1e-12)
+    assert cell["emd_se"] > 0                   # two trainings with different seeds differ
+    assert cells[("unseen", "source", "cvae", "", 0)]["runs"] == 1      # a bare source: one evaluation
     rows = [line for line in text.splitlines() if line.startswith("| ") and "k=" in line]
     assert rows and all(" - " not in f" {cell} " for line in rows for cell in line.split("|")[3:-1]), text
     header = next(line for line in text.splitlines() if line.startswith("| | K |"))
@@ -337,9 +358,41 @@ def test_tiny_grasp_study_end_to_end_from_the_cli(workdirs):
     assert (out / "report" / "grasp_vs_steps.png").is_file()
     study = json.loads((out / "study.json").read_text())
     assert not any(study["skipped"].values())
-    r = invoke("grasp-study", "--budget", "tiny", "--out", out, "--device", "cpu")
+    r = invoke("grasp-study", "--budget", "tiny", "--out", out, "--device", "cpu", "--train-seeds", "0,1")
     assert r.exit_code == 0 and "nothing was redone" in r.output, r.output
     assert all(json.loads((out / "study.json").read_text())["skipped"].values())
+    r = invoke("grasp-study", "--budget", "tiny", "--out", out, "--device", "cpu", "--train-seeds", "1,1")
+    assert r.exit_code == 2 and "--train-seeds 1,1" in r.output, r.output
+
+
+def test_grasp_cells_pool_training_runs_with_the_larger_standard_error():
+    """grasp_tables.cells against hand-computed numbers: two runs x two seeds x two objects.
+    Runs that disagree: the between-run error sd(run means)/sqrt(R) wins; runs that agree with
+    noisy seeds: the evaluation seeds' floor sqrt(mean(s_r^2 / S) / R) wins."""
+    import polars as pl
+
+    from pipeline.analysis import grasp_tables
+
+    def frame(values):
+        return pl.DataFrame([dict(split="test", method="bridger", source_kind="cvae", interpolant="power3", steps=5,
+                                  eval=run, seed=seed, object=f"o{i}", success_rate=x, emd=1.0 - x)
+                             for (run, seed), xs in values.items() for i, x in enumerate(xs)])
+
+    # per-seed means a: 0.2, 0.4 (run mean 0.3); b: 0.7, 0.7 (0.7): between 0.4/sqrt(2)/sqrt(2) = 0.2;
+    # floor: a's s^2 = 0.02, b's 0: sqrt((0.02/2 + 0)/2 / 2) = 0.05
+    c = grasp_tables.cells(frame({("a", 0): [0.1, 0.3], ("a", 1): [0.4, 0.4], ("b", 0): [0.7, 0.7],
+                                  ("b", 1): [0.6, 0.8]})).row(0, named=True)
+    assert (c["runs"], c["seeds"], c["objects"]) == (2, 2, 2)
+    assert c["success_rate_mean"] == pytest.approx(0.5) and c["emd_mean"] == pytest.approx(0.5)
+    assert c["success_rate_se"] == pytest.approx(0.2) and c["emd_se"] == pytest.approx(0.2)
+    assert c["success_rate_std"] == pytest.approx(np.std([0.2, 0.4, 0.7, 0.7]))
+    # equal run means 0.5 and 0.5, seeds 0.3 / 0.7 in both: between 0, floor sqrt((0.08/2)/2) = sqrt(0.02)
+    c = grasp_tables.cells(frame({("a", 0): [0.3], ("a", 1): [0.7], ("b", 0): [0.7], ("b", 1): [0.3]})).row(0, named=True)
+    assert c["success_rate_se"] == pytest.approx(np.sqrt(0.02))
+    # one run, one seed: no error, and the table shows the mean alone
+    one = grasp_tables.cells(frame({("a", 0): [0.25, 0.75]}))
+    assert one.row(0, named=True)["success_rate_se"] is None
+    assert "| Seen categories | k=5 | 0.50 |" in "\n".join(grasp_tables.table(one, "success_rate", paper=False))
 
 
 def test_the_report_says_where_bridger_beats_se3dif_and_where_not():
@@ -348,9 +401,10 @@ def test_the_report_says_where_bridger_beats_se3dif_and_where_not():
 
     from pipeline.analysis import grasp_tables
 
-    def cell(method, src, interp, k, sr, sr_std, emd, emd_std):
+    def cell(method, src, interp, k, sr, sr_std, emd, emd_std):     # 4 seeds of one run: se = std / 2
         return dict(split="test", method=method, source_kind=src, interpolant=interp, steps=k,
-                    success_rate_mean=sr, success_rate_std=sr_std, emd_mean=emd, emd_std=emd_std, seeds=4, objects=3)
+                    success_rate_mean=sr, success_rate_std=sr_std, emd_mean=emd, emd_std=emd_std, seeds=4, objects=3,
+                    runs=1, success_rate_se=sr_std / 2, emd_se=emd_std / 2)
 
     c = pl.DataFrame([cell("bridger", "cvae", "power3", 5, 0.80, 0.02, 0.30, 0.01),
                       cell("se3dif", "gaussian", "", 5, 0.40, 0.02, 0.60, 0.01),     # BRIDGeR far ahead

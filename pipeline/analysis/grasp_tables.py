@@ -4,7 +4,9 @@
 Rows K (0 = the source alone, from bare-source evaluations), grouped by "Seen categories"
 (the dataset's test split: new objects of the training categories; the train split, when
 evaluated, gets its own group) and "Unseen categories" (split "unseen"); columns method /
-source (/ interpolant). A cell is mean ± std over seeds of the per-seed mean over objects.
+source (/ interpolant). A cell pools a column's training runs (one evaluation folder each)
+and evaluation seeds: the mean of the per-(run, seed) means over objects, ± its standard
+error with the spread between training runs in it (`cells`).
 A second pair of tables puts BRIDGeR Power3 beside Linear (the paper's interpolant tables).
 
 Paper numbers beside ours, in parentheses, only at K ∈ {0, 5, 10} where the paper's full
@@ -105,14 +107,37 @@ def load(folders: list[Path]) -> pl.DataFrame:
 
 
 def cells(df: pl.DataFrame) -> pl.DataFrame:
-    """(split, method, source_kind, interpolant, steps) -> mean, std over seeds of both metrics."""
+    """(split, method, source_kind, interpolant, steps) -> per metric: mean, std and se; runs,
+    seeds, objects.
+
+    A training run is one evaluation folder (the `eval` column); x_rs is run r's mean over
+    objects at evaluation seed s (R runs, S_r seeds each). mean = the mean of the x_rs; std =
+    their spread (ddof 0: the paper's "± std over seeds", here over runs × seeds); se = the
+    larger of the between-run standard error sd(x̄_r)/√R (ddof 1; it holds the training spread
+    and the evaluation noise both) and the evaluation seeds' own, √(mean_r(s_r²/S_r)/R) with
+    s_r² the variance (ddof 1) of run r's x_rs: the floor keeps R = 3 runs that happen to agree
+    from claiming less noise than one run's seeds show (the demo's `se_with_runs` rule). None
+    where neither exists (one run, one seed)."""
     keys = ["split", "method", "source_kind", "interpolant", "steps"]
-    per_seed = df.group_by(keys + ["seed"]).agg(pl.col("success_rate").mean(), pl.col("emd").mean(),
-                                                pl.col("object").n_unique().alias("objects"))
-    return per_seed.group_by(keys).agg(
-        pl.col("success_rate").mean().alias("success_rate_mean"), pl.col("success_rate").std(ddof=0).alias("success_rate_std"),
-        pl.col("emd").mean().alias("emd_mean"), pl.col("emd").std(ddof=0).alias("emd_std"),
+    metrics = ("success_rate", "emd")
+    run_col = "eval" if "eval" in df.columns else None
+    if run_col is None:
+        df = df.with_columns(pl.lit("").alias("eval"))
+    per_seed = df.group_by(keys + ["eval", "seed"]).agg(*(pl.col(m).mean() for m in metrics),
+                                                        pl.col("object").n_unique().alias("objects"))
+    per_run = per_seed.group_by(keys + ["eval"]).agg(
+        *(pl.col(m).mean().alias(f"{m}_run") for m in metrics),
+        *((pl.col(m).var(ddof=1) / pl.len()).alias(f"{m}_within") for m in metrics))
+    between = per_run.group_by(keys).agg(
+        pl.len().alias("runs"),
+        *((pl.col(f"{m}_run").std(ddof=1) / pl.len().sqrt()).alias(f"{m}_se_runs") for m in metrics),
+        *((pl.col(f"{m}_within").mean() / pl.len()).sqrt().alias(f"{m}_se_eval") for m in metrics))
+    c = per_seed.group_by(keys).agg(
+        *(e for m in metrics for e in (pl.col(m).mean().alias(f"{m}_mean"), pl.col(m).std(ddof=0).alias(f"{m}_std"))),
         pl.col("seed").n_unique().alias("seeds"), pl.col("objects").max().alias("objects"))
+    c = c.join(between, on=keys, how="left", nulls_equal=True)
+    c = c.with_columns(*(pl.max_horizontal(f"{m}_se_runs", f"{m}_se_eval").alias(f"{m}_se") for m in metrics))
+    return c.drop([f"{m}_se_{k}" for m in metrics for k in ("runs", "eval")])
 
 
 
@@ -144,8 +169,13 @@ def grid(c: pl.DataFrame) -> tuple[list, list, dict]:
     return cols, sorted({k for _, _, k in out}), out
 
 
+def _missing(x) -> bool:
+    return x is None or (isinstance(x, float) and np.isnan(x))
+
+
 def _fmt(m, s) -> str:
-    return "-" if m is None or (isinstance(m, float) and np.isnan(m)) else f"{m:.2f} ± {0 if s is None or np.isnan(s) else s:.2f}"
+    """mean ± standard error; the mean alone where there is no error (one run, one seed)."""
+    return "-" if _missing(m) else f"{m:.2f}" + ("" if _missing(s) else f" ± {s:.2f}")
 
 
 def table(c: pl.DataFrame, metric: str, columns_filter=None, paper: bool = True) -> list[str]:
@@ -162,7 +192,7 @@ def table(c: pl.DataFrame, metric: str, columns_filter=None, paper: bool = True)
             row = [name, f"k={k}"]
             for col in cols:
                 r = g.get((split, col, k))
-                text = _fmt(r[f"{metric}_mean"], r[f"{metric}_std"]) if r else "-"
+                text = _fmt(r[f"{metric}_mean"], r[f"{metric}_se"]) if r else "-"
                 ref = PAPER[metric].get((group, col, k)) if paper and split != "train" else None
                 if ref is not None:
                     text += f" (paper {ref[0]:.2f} ± {ref[1]:.2f})"
@@ -174,7 +204,8 @@ def table(c: pl.DataFrame, metric: str, columns_filter=None, paper: bool = True)
 def versus(c: pl.DataFrame, baseline: str) -> list[str]:
     """Where BRIDGeR (each Power3 column) beats the method `baseline` and where it does not, per
     split and K >= 1: success higher (EMD lower) by more than two standard errors of the
-    difference over seeds (se² = std²/seeds of each cell; std over seeds, ddof 0)."""
+    difference, √(se_a² + se_b²) with each cell's `se` (training runs and seeds, `cells`; a
+    cell without one counts 0)."""
     cols, ks, g = grid(c)
     base = [col for col in cols if col[0] == baseline]
     ours = [col for col in cols if col[0] in METHODS and METHODS[col[0]].primary and col[2] == "power3"]
@@ -182,7 +213,8 @@ def versus(c: pl.DataFrame, baseline: str) -> list[str]:
         return []
     lines = [f"## BRIDGeR against {method_label(baseline)}", "",
              f"Per split and K: BRIDGeR (Power3) minus {method_label(baseline)}; \"beats\" = better by more than two "
-             "standard errors of the difference over seeds (success higher, EMD lower), \"loses\" = worse by as much.", "",
+             "standard errors of the difference (training runs and evaluation seeds; success higher, EMD lower), "
+             "\"loses\" = worse by as much.", "",
              "| | K | column | success diff | EMD diff | verdict |", "|---|---|---|---|---|---|"]
     for split in [s for s in ("test", "unseen") if any(k[0] == s for k in g)]:
         for k in (k for k in ks if k >= 1):
@@ -194,7 +226,7 @@ def versus(c: pl.DataFrame, baseline: str) -> list[str]:
                 verdict = []
                 for metric, sign in (("success_rate", 1), ("emd", -1)):
                     d = sign * (r[f"{metric}_mean"] - b[f"{metric}_mean"])
-                    se = np.sqrt(sum((x[f"{metric}_std"] or 0.0) ** 2 / max(1, x["seeds"]) for x in (r, b)))
+                    se = np.sqrt(sum(0.0 if _missing(x[f"{metric}_se"]) else x[f"{metric}_se"] ** 2 for x in (r, b)))
                     word = "beats" if d > 2 * se else "loses" if d < -2 * se else "no clear difference"
                     verdict.append(f"{'success' if metric == 'success_rate' else 'EMD'}: {word}")
                 lines.append(f"| {GROUPS[split][1]} | k={k} | {_label(col)} | "
@@ -205,8 +237,13 @@ def versus(c: pl.DataFrame, baseline: str) -> list[str]:
 
 def markdown(c: pl.DataFrame) -> str:
     objects = int(c["objects"].max()) if c.height else 0
+    runs = int(c.filter(pl.col("method") != "source")["runs"].max() or 1) if c.height else 0
+    seeds = int(c["seeds"].max()) if c.height else 0
     out = ["# Grasp generation: success rate and EMD against diffusion steps K", "",
-           "Cells: mean ± std over seeds of the per-seed mean over objects. K = 0 is the source alone (DDIM's: the "
+           f"Cells: mean ± standard error over {runs} training run{'s' if runs != 1 else ''} per model × {seeds} "
+           f"evaluation seed{'s' if seeds != 1 else ''} of the per-seed mean over objects (the error includes the "
+           "spread between training runs; none is shown where one run and one seed give none). "
+           "K = 0 is the source alone (DDIM's: the "
            "Gaussian). Seen categories = the test split (new objects of the training categories); unseen = objects "
            "of categories never trained on. In parentheses: the paper's number for the same column and K "
            "(Tables VI / VII and the interpolant tables; ACRONYM in Isaac Gym, so a trend to compare, not a target).",
@@ -240,7 +277,7 @@ def plot(c: pl.DataFrame, path: Path) -> Path:
                     continue
                 x = [k for k, _ in pts]
                 y = [r[f"{metric}_mean"] for _, r in pts]
-                e = [0.0 if r[f"{metric}_std"] is None else r[f"{metric}_std"] for _, r in pts]
+                e = [0.0 if _missing(r[f"{metric}_se"]) else r[f"{metric}_se"] for _, r in pts]
                 ax.errorbar(x, y, yerr=e, marker="o", ms=4, capsize=3, color=f"C{n % 10}",
                             ls="--" if col[2] == "linear" else "-", label=_label(col))
             ax.set_xscale("symlog", linthresh=1)
