@@ -86,7 +86,8 @@ paper-adroit-expert: $(STAMP)
 
 # The 6-DoF grasp study (Tables II, VI, VII): procedural objects labelled by the MuJoCo grasp
 # test -> PointNet CVAE -> BRIDGeR (CVAE, heuristic, Gaussian; Power3, Linear), DDIM and
-# residual -> success and EMD at each K -> report. GRASP_BUDGET=default | tiny.
+# residual and SE(3)-DiF, each on three training seeds (default budget) -> success and EMD at
+# each K -> report. GRASP_BUDGET=default | tiny.
 GRASP_BUDGET ?= default
 paper-grasp: $(STAMP)
 	$(BRIDGER) grasp-study --budget $(GRASP_BUDGET) --out runs/paper-grasp-$(GRASP_BUDGET) --executor $(EXECUTOR)

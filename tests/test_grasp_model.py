@@ -336,6 +336,7 @@ def test_tiny_grasp_study_end_to_end_from_the_cli(workdirs):
             {k: v for k, v in second.items() if k not in ("seed", "out")}
     text = (out / "report" / "table.md").read_text()
     assert "over 2 training runs per model × 1 evaluation seed" in text, text
+    assert "## BRIDGeR against DDIM" in text and "## BRIDGeR against SE(3)-DiF" in text
     cells = {(c["split"], c["method"], c["source_kind"], c["interpolant"], c["steps"]): c
              for c in json.loads((out / "report" / "cells.json").read_text())}
     cell = cells[("unseen", "bridger", "cvae", "power3", 2)]     # the tiny budget's objects: no test split
@@ -414,7 +415,7 @@ def test_the_report_says_where_bridger_beats_se3dif_and_where_not():
                       cell("se3dif", "gaussian", "", 20, 0.52, 0.20, 0.49, 0.20)])   # within the noise
     lines = grasp_tables.versus(c, "se3dif")
     rows = {line.split("|")[2].strip(): line for line in lines if line.startswith("| Seen")}
-    assert "success: beats; EMD: beats" in rows["k=5"] and "+0.40" in rows["k=5"]
+    assert "success: beats; EMD: beats" in rows["k=5"] and "+0.400 ± 0.014" in rows["k=5"]   # se sqrt(2) * 0.01
     assert "success: loses; EMD: loses" in rows["k=10"]
     assert "success: no clear difference; EMD: no clear difference" in rows["k=20"]
     assert grasp_tables.versus(c.filter(pl.col("method") != "se3dif"), "se3dif") == []

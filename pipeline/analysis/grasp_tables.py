@@ -215,7 +215,7 @@ def versus(c: pl.DataFrame, baseline: str) -> list[str]:
              f"Per split and K: BRIDGeR (Power3) minus {method_label(baseline)}; \"beats\" = better by more than two "
              "standard errors of the difference (training runs and evaluation seeds; success higher, EMD lower), "
              "\"loses\" = worse by as much.", "",
-             "| | K | column | success diff | EMD diff | verdict |", "|---|---|---|---|---|---|"]
+             "| | K | column | success diff ± se | EMD diff ± se | verdict |", "|---|---|---|---|---|---|"]
     for split in [s for s in ("test", "unseen") if any(k[0] == s for k in g)]:
         for k in (k for k in ks if k >= 1):
             b = g.get((split, base[0], k))
@@ -223,14 +223,14 @@ def versus(c: pl.DataFrame, baseline: str) -> list[str]:
                 r = g.get((split, col, k))
                 if b is None or r is None:
                     continue
-                verdict = []
+                verdict, diffs = [], []
                 for metric, sign in (("success_rate", 1), ("emd", -1)):
-                    d = sign * (r[f"{metric}_mean"] - b[f"{metric}_mean"])
+                    d = r[f"{metric}_mean"] - b[f"{metric}_mean"]
                     se = np.sqrt(sum(0.0 if _missing(x[f"{metric}_se"]) else x[f"{metric}_se"] ** 2 for x in (r, b)))
-                    word = "beats" if d > 2 * se else "loses" if d < -2 * se else "no clear difference"
+                    word = "beats" if sign * d > 2 * se else "loses" if sign * d < -2 * se else "no clear difference"
                     verdict.append(f"{'success' if metric == 'success_rate' else 'EMD'}: {word}")
-                lines.append(f"| {GROUPS[split][1]} | k={k} | {_label(col)} | "
-                             f"{r['success_rate_mean'] - b['success_rate_mean']:+.2f} | {r['emd_mean'] - b['emd_mean']:+.2f} | "
+                    diffs.append(f"{d:+.3f} ± {se:.3f}")
+                lines.append(f"| {GROUPS[split][1]} | k={k} | {_label(col)} | {diffs[0]} | {diffs[1]} | "
                              f"{'; '.join(verdict)} |")
     return lines + [""] if len(lines) > 6 else []      # no test or unseen cells to compare: no section
 
@@ -251,7 +251,7 @@ def markdown(c: pl.DataFrame) -> str:
     for metric, title in METRICS.items():
         out += [f"## {title} (layout of Table {'II / VI' if metric == 'success_rate' else 'VII'})", ""]
         out += table(c, metric, lambda col: col[2] != "linear") + [""]
-    out += versus(c, "se3dif")
+    out += versus(c, "ddim") + versus(c, "se3dif")
     lin = [col for col in grid(c)[0] if col[2] == "linear"]
     if lin:
         for metric, title in METRICS.items():
