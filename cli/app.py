@@ -142,6 +142,15 @@ def _root(version: bool = typer.Option(False, "--version", callback=_version, is
     """BRIDGeR: refine a source policy into the expert's with stochastic interpolants."""
 
 
+def int_list(option: str, text: str) -> tuple[int, ...]:
+    """A comma list of integers given to `option` ("0,1,2" -> (0, 1, 2)); a clear error otherwise."""
+    from pipeline.errors import UserError  # noqa: PLC0415
+    try:
+        return tuple(int(p) for p in text.replace(" ", "").split(",") if p)
+    except ValueError:
+        raise UserError(f"{option} {text!r}: expected a comma list of integers") from None
+
+
 def load_stage(name: str):
     """A stage module, imported when its command runs: stages load torch and MuJoCo, and
     `bridger --help` must not (tests/test_cli_startup.py)."""

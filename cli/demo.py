@@ -8,7 +8,7 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from cli.app import app
+from cli.app import app, int_list
 from stages.configs import DataSizeConfig, DemoConfig, comma_list, default_of
 
 console = Console(soft_wrap=True)  # paths stay whole on one line
@@ -27,14 +27,6 @@ def _progress():
             task = current["task"] = bar.add_task(description, total=total)
             return lambda n: bar.update(task, completed=n)
         yield start, bar.console
-
-
-def _ints(option: str, text: str) -> tuple[int, ...]:
-    from pipeline.errors import UserError  # noqa: PLC0415
-    try:
-        return tuple(int(p) for p in text.split(",") if p.strip())
-    except ValueError:
-        raise UserError(f"{option} {text!r}: expected a comma list of integers") from None
 
 
 @app.command("demo")
@@ -87,8 +79,8 @@ def demo(
                            tasks=tuple(t.strip() for t in tasks.split(",") if t.strip()), sampler=sampler,
                            velocity=velocity, prediction=prediction, gamma_scale=gamma_scale, eps_scale=eps_scale,
                            device=device, threads=threads, workers=workers, data_size=data_size, executor=executor,
-                           train_seeds=None if train_seeds is None else _ints("--train-seeds", train_seeds),
-                           steps=None if steps is None else _ints("--steps", steps),
+                           train_seeds=None if train_seeds is None else int_list("--train-seeds", train_seeds),
+                           steps=None if steps is None else int_list("--steps", steps),
                            models=None if models is None else tuple(m.strip() for m in models.split(",") if m.strip()),
                            overwrite=overwrite)
     with _progress() as (start, bar_console):
@@ -123,7 +115,7 @@ def datasize(
     from stages import datasize as stage  # noqa: PLC0415
 
     cfg = stage.DataSizeConfig(demos=demos, out=out, budget=budget, steps=steps, device=device, threads=threads,
-                               train_seeds=None if train_seeds is None else _ints("--train-seeds", train_seeds),
+                               train_seeds=None if train_seeds is None else int_list("--train-seeds", train_seeds),
                                workers=workers, overwrite=overwrite, executor=executor,
                                sizes=tuple(s.strip() for s in sizes.split(",") if s.strip()))
     with _progress() as (start, bar_console):

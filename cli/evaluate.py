@@ -7,19 +7,11 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from cli.app import app
-from stages.common import StageError
+from cli.app import app, int_list
 from pipeline.sources.kinds import refs_help
 from stages.configs import EvalConfig, ReportConfig, comma_list, default_of
 
 console = Console()
-
-
-def _ints(text: str, option: str) -> tuple[int, ...]:
-    try:
-        return tuple(int(x) for x in text.replace(" ", "").split(",") if x != "")
-    except ValueError:
-        raise StageError(f"{option}: expected comma-separated integers, got {text!r}") from None
 
 
 @app.command("evaluate")
@@ -59,9 +51,9 @@ def evaluate(
     On a grasp run (or --task grasp --dataset D): N grasps per object, MuJoCo-tested, with EMD."""
     from stages import evaluate as stage  # noqa: PLC0415
 
-    cfg = stage.EvalConfig(target=target, task=task, steps=_ints(steps, "--steps"), sampler=sampler,
+    cfg = stage.EvalConfig(target=target, task=task, steps=int_list("--steps", steps), sampler=sampler,
                            episodes=episodes,
-                           seeds=_ints(seeds, "--seeds"), envs=envs, env_workers=env_workers, rerun=rerun, rerun_episodes=rerun_episodes,
+                           seeds=int_list("--seeds", seeds), envs=envs, env_workers=env_workers, rerun=rerun, rerun_episodes=rerun_episodes,
                            camera_every=camera_every, camera=camera, camera_size=camera_size, dataset=dataset, out=out, device=device,
                            obs_horizon=obs_horizon, pred_horizon=pred_horizon, action_horizon=action_horizon,
                            torch_threads=threads, grasps=grasps,

@@ -6,8 +6,7 @@ from typing import Optional
 import typer
 from rich.console import Console
 
-from cli.app import app
-from cli.demo import _ints
+from cli.app import app, int_list
 from stages.configs import default_of
 from stages.grasp_study import GraspStudyConfig  # light: no torch
 
@@ -38,7 +37,7 @@ def grasp_study(
 
     cfg = stage.GraspStudyConfig(budget=budget, out=out, gamma_scale=gamma_scale, eps_scale=eps_scale,
                                  sampler=sampler, device=device, threads=threads, seed=seed, workers=workers,
-                                 train_seeds=None if train_seeds is None else _ints("--train-seeds", train_seeds),
+                                 train_seeds=None if train_seeds is None else int_list("--train-seeds", train_seeds),
                                  executor=executor, overwrite=overwrite)
     result = stage.run(cfg, log=lambda line: console.print(line))
     done = [k for k, v in result.skipped.items() if v]

@@ -319,6 +319,11 @@ def test_bad_grasp_input_exits_2(grasp_data, workdirs):
     assert r.exit_code == 2 and "--grasps" in r.output
     r = invoke("evaluate", "heuristic", "--task", "grasp", "--device", "cpu")
     assert r.exit_code == 2 and "--dataset" in r.output
+    r = invoke("evaluate", "g-bad", "--seeds", "0,one", "--device", "cpu")
+    assert r.exit_code == 2 and "--seeds '0,one': expected a comma list of integers" in r.output, r.output
+    out = workdirs[1] / "no-study"
+    r = invoke("grasp-study", "--budget", "tiny", "--out", out, "--train-seeds", "0,x")
+    assert r.exit_code == 2 and "--train-seeds '0,x'" in r.output and not out.exists(), r.output
 
 
 # --- the study end to end ------------------------------------------------------------------------------
