@@ -375,8 +375,6 @@ def test_grasp_cells_pool_training_runs_with_the_larger_standard_error():
     """grasp_tables.cells against hand-computed numbers: two runs x two seeds x two objects.
     Runs that disagree: the between-run error sd(run means)/sqrt(R) wins; runs that agree with
     noisy seeds: the evaluation seeds' floor sqrt(mean(s_r^2 / S) / R) wins."""
-    import polars as pl
-
     from pipeline.analysis import grasp_tables
 
     def frame(values):

@@ -120,8 +120,7 @@ def cells(df: pl.DataFrame) -> pl.DataFrame:
     where neither exists (one run, one seed)."""
     keys = ["split", "method", "source_kind", "interpolant", "steps"]
     metrics = ("success_rate", "emd")
-    run_col = "eval" if "eval" in df.columns else None
-    if run_col is None:
+    if "eval" not in df.columns:            # one folder's rows: one run
         df = df.with_columns(pl.lit("").alias("eval"))
     per_seed = df.group_by(keys + ["eval", "seed"]).agg(*(pl.col(m).mean() for m in metrics),
                                                         pl.col("object").n_unique().alias("objects"))
@@ -237,10 +236,12 @@ def versus(c: pl.DataFrame, baseline: str) -> list[str]:
 
 def markdown(c: pl.DataFrame) -> str:
     objects = int(c["objects"].max()) if c.height else 0
-    runs = int(c.filter(pl.col("method") != "source")["runs"].max() or 1) if c.height else 0
+    trained = c.filter(pl.col("method") != "source")["runs"] if c.height else pl.Series([1])
+    lo, hi = int(trained.min() or 1), int(trained.max() or 1)     # a report of other runs can mix counts
+    runs = f"{lo}" if lo == hi else f"{lo}–{hi}"
     seeds = int(c["seeds"].max()) if c.height else 0
     out = ["# Grasp generation: success rate and EMD against diffusion steps K", "",
-           f"Cells: mean ± standard error over {runs} training run{'s' if runs != 1 else ''} per model × {seeds} "
+           f"Cells: mean ± standard error over {runs} training run{'s' if hi != 1 else ''} per model × {seeds} "
            f"evaluation seed{'s' if seeds != 1 else ''} of the per-seed mean over objects (the error includes the "
            "spread between training runs; none is shown where one run and one seed give none). "
            "K = 0 is the source alone (DDIM's: the "
